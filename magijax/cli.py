@@ -1,0 +1,117 @@
+"""The `magijax` command.
+
+    magijax scenes                       list bundled scenes (and those in --scenes-dir / $MAGIJAX_SCENES)
+    magijax capture --scene castle_60m   capture exact depth + RGB from the scene's start poses, report coverage
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _scene_names(scenes_dir: str | None) -> list[tuple[str, Path]]:
+    from .scene import BUNDLED_DIR, MESH_SUFFIXES
+
+    rows = []
+    folders = [Path(d) for d in (scenes_dir, os.environ.get("MAGIJAX_SCENES")) if d] + [BUNDLED_DIR]
+    seen = set()
+    for folder in folders:
+        if not folder.is_dir():
+            continue
+        for p in sorted(folder.iterdir()):
+            if p.suffix.lower() in MESH_SUFFIXES and p.stem not in seen:
+                seen.add(p.stem)
+                rows.append((p.stem, p))
+    return rows
+
+
+def cmd_scenes(args) -> int:
+    from .scene import load_scene
+
+    rows = _scene_names(args.scenes_dir)
+    print(f"{'scene':24s} {'kind':8s} {'faces':>7s} {'size x, y, z (m)':>22s} {'S (m)':>7s}  grid      source")
+    for name, path in rows:
+        s = load_scene(path).summary()
+        size = " x ".join(f"{v:.1f}" for v in s["size_m"])
+        grid = "x".join(str(v) for v in s["grid"])
+        print(f"{name:24s} {s['kind']:8s} {s['faces']:7d} {size:>22s} {s['scale_S']:7.1f}  {grid:9s} {path.parent}")
+    return 0
+
+
+def cmd_capture(args) -> int:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import trimesh
+
+    from .camera import Camera
+    from .metrics import CoverageTracker
+    from .scene import load_scene
+    from .sensor import backproject, capture_depth
+
+    t0 = time.perf_counter()
+    scene = load_scene(args.scene, scenes_dir=args.scenes_dir)
+    cam = Camera.from_fov(args.height, args.width, args.fov)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    tracker = CoverageTracker.for_scene(scene, n=args.samples, seed=args.seed)
+    poses = scene.start_c2w
+    depth, rgb = capture_depth(scene, cam, poses, return_rgb=True)
+    coverage, points = [], []
+    for k in range(len(poses)):
+        pts = backproject(cam, poses[k], depth[k])
+        points.append(pts)
+        coverage.append(tracker.update(pts))
+        plt.imsave(out / f"rgb_{k:02d}.png", np.clip(rgb[k], 0, 1))
+        plt.imsave(out / f"depth_{k:02d}.png", depth[k], cmap="viridis")
+        print(f"view {k}: {int((depth[k] > 0).sum())} hits, coverage {coverage[-1]:.4f}")
+    cloud = np.concatenate(points)
+    trimesh.PointCloud(cloud).export(out / "reconstruction.ply")
+    metrics = {"scene": scene.name, "kind": scene.kind, "views": len(poses), "height": cam.height,
+               "width": cam.width, "coverage": coverage, "final_coverage": coverage[-1],
+               "c2w": poses.tolist(), "settings": scene.settings, "wall_s": time.perf_counter() - t0}
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
+    print(f"{scene.name}: coverage {coverage[-1]:.4f} after {len(poses)} start views; wrote {out}/")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="magijax", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True)
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--scenes-dir", default=None, help="extra folder of scenes (also $MAGIJAX_SCENES)")
+
+    sub.add_parser("scenes", parents=[common], help="list scenes")
+
+    c = sub.add_parser("capture", parents=[common], help="capture depth + RGB from the start poses")
+    c.add_argument("--scene", default="castle_60m", help="bundled name or mesh path")
+    c.add_argument("--mesh", dest="scene", help="alias of --scene for a mesh path")
+    c.add_argument("--height", type=int, default=256)
+    c.add_argument("--width", type=int, default=456)
+    c.add_argument("--fov", type=float, default=60.0, help="vertical field of view, degrees")
+    c.add_argument("--samples", type=int, default=100_000, help="true-surface samples for coverage")
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--out", default="runs/capture")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return {"scenes": cmd_scenes, "capture": cmd_capture}[args.command](args)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"magijax: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

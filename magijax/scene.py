@@ -1,0 +1,470 @@
+"""Scenes: a true mesh plus the boxes, pose grid and start poses of an exploration task.
+
+`load_scene(name_or_path)` accepts a bundled scene name (`magijax scenes` lists them), the name of a scene in
+a folder given by ``scenes_dir=`` or the ``MAGIJAX_SCENES`` environment variable, or a path to any mesh file
+trimesh reads (.ply .obj .glb .gltf .off .stl).
+
+Settings come from an optional JSON file beside the mesh, looked up in this order: ``<stem>.json``,
+``<stem>_settings.json``, ``settings.json`` (the last is the Macarons per-scene-folder layout). Two layouts
+are understood:
+
+magijax layout (Z-up, metres; every key optional)::
+
+    {
+      "kind": "outdoor" | "indoor",
+      "up_axis": "z" | "y",                 # "y": the mesh and every box below are Y-up, converted on load
+      "scene_box":  {"min": [x, y, z], "max": [x, y, z]},   # where the true surface is sampled
+      "camera_box": {"min": [x, y, z], "max": [x, y, z]},   # where the agent may fly
+      "pose_grid": [nx, ny, nz],            # cell-centre positions over the camera box
+      "start_poses": [[ix, iy, iz, i_elev, i_azim], ...],   # grid indices
+      "ground_clearance": 1.0               # metres, lowest camera height above the scene box floor
+    }
+
+Macarons layout (``{"scene": {"x_min", "x_max", ...}, "camera": {"x_min", "x_max", "pose_l", "pose_w",
+"pose_h", "pose_n_theta", "pose_n_azim", "start_positions"}}``), which is Y-up: the mesh is rotated to Z-up by
+(x, y, z) -> (x, -z, y); boxes and grid indices are converted with it (Macarons' pose_l / pose_w / pose_h run
+along x / y(up) / z). Azimuth indices are kept as they are (our azimuth is about +Z from +X).
+
+Anything not given is derived from the mesh bounds (see `derive_settings`): scene box = mesh bounds;
+S = mean extent of the scene box; outdoor camera box = scene box grown by ``0.2 S`` sideways and above,
+floor at the ground clearance ``max(0.5 m, 0.02 S)``; indoor camera box = scene box shrunk by the clearance;
+pose grid with cells of about ``S / 4`` (outdoor) or ``S / 10`` (indoor); 5 seeded start poses at grid
+cells clear of geometry. "Indoor" is detected when the mesh seen from outside its bounds shows mostly back
+faces (normals pointing into rooms, see `detect_kind`).
+
+The drone pose grid has elevations {-60, -30, 0, 30, 60} deg and 10 azimuth steps of 36 deg (PAPER.md).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+BUNDLED_DIR = Path(__file__).parent / "data" / "scenes"
+MESH_SUFFIXES = (".ply", ".obj", ".glb", ".gltf", ".off", ".stl")
+ELEVATIONS_DEG = (-60.0, -30.0, 0.0, 30.0, 60.0)
+N_AZIMUTH = 10
+N_START_POSES = 5
+CAMERA_MARGIN_FRACTION = 0.2     # outdoor camera box grows the scene box by this fraction of S
+CLEARANCE_FRACTION = 0.02        # ground clearance / indoor wall margin as a fraction of S ...
+MIN_CLEARANCE_M = 0.5            # ... but at least this many metres
+CELLS_PER_S = {"outdoor": 4.0, "indoor": 10.0}
+MAX_CELLS_PER_AXIS = 16
+
+
+def _y_up_to_z_up(points: np.ndarray) -> np.ndarray:
+    p = np.asarray(points, np.float64)
+    return np.stack([p[..., 0], -p[..., 2], p[..., 1]], axis=-1)
+
+
+def _box_y_up_to_z_up(lo, hi) -> np.ndarray:
+    a, b = _y_up_to_z_up(np.asarray(lo)), _y_up_to_z_up(np.asarray(hi))
+    return np.stack([np.minimum(a, b), np.maximum(a, b)])
+
+
+@dataclasses.dataclass
+class Scene:
+    """A true mesh and its exploration task. Host-side (numpy / trimesh), never traced.
+
+    Attributes:
+      name: scene name (file stem for paths).
+      path: the mesh file.
+      mesh: the true surface, Z-up metres.
+      kind: "outdoor" or "indoor".
+      scene_box: ``[2, 3]`` min / max corners of the region whose surface counts for coverage.
+      camera_box: ``[2, 3]`` min / max corners of where the camera may be.
+      grid_shape: (nx, ny, nz) number of cell-centre positions per axis of the camera box.
+      start_indices: ``[K, 5]`` int start poses (ix, iy, iz, i_elev, i_azim).
+      ground_clearance: metres.
+      settings_source: "json", "macarons" or "derived" (what each field came from is in ``settings``).
+      settings: the resolved settings as a JSON-able dict (magijax layout).
+    """
+
+    name: str
+    path: Path
+    mesh: trimesh.Trimesh
+    kind: str
+    scene_box: np.ndarray
+    camera_box: np.ndarray
+    grid_shape: tuple[int, int, int]
+    start_indices: np.ndarray
+    ground_clearance: float
+    settings_source: str
+    settings: dict
+
+    elevations_deg: tuple[float, ...] = ELEVATIONS_DEG
+    n_azimuth: int = N_AZIMUTH
+
+    @property
+    def scale(self) -> float:
+        """S: mean extent of the scene box (PAPER.md); d_th = S / 2."""
+        return float(np.mean(self.scene_box[1] - self.scene_box[0]))
+
+    @property
+    def cell_size(self) -> np.ndarray:
+        """``[3]`` size of one pose-grid cell in metres."""
+        return (self.camera_box[1] - self.camera_box[0]) / np.asarray(self.grid_shape, np.float64)
+
+    def grid_position(self, index) -> np.ndarray:
+        """World position ``[..., 3]`` of cell-centre grid indices ``[..., 3]``."""
+        idx = np.asarray(index, np.float64)
+        return self.camera_box[0] + (idx + 0.5) * self.cell_size
+
+    def pose_angles(self, index) -> tuple[np.ndarray, np.ndarray]:
+        """(elevation_deg, azimuth_deg) of pose indices ``[..., 5]``."""
+        idx = np.asarray(index)
+        return (np.asarray(self.elevations_deg)[idx[..., 3]], idx[..., 4] * (360.0 / self.n_azimuth))
+
+    def pose_c2w(self, index) -> np.ndarray:
+        """Camera-to-world ``[..., 4, 4]`` float32 of pose indices ``[..., 5]``."""
+        from .camera import c2w_from_angles
+
+        idx = np.asarray(index)
+        elev, azim = self.pose_angles(idx)
+        return np.asarray(c2w_from_angles(self.grid_position(idx[..., :3]), elev, azim))
+
+    @property
+    def start_c2w(self) -> np.ndarray:
+        """``[K, 4, 4]`` start poses."""
+        return self.pose_c2w(self.start_indices)
+
+    @functools.cached_property
+    def intersector(self):
+        """The embree ray caster of the true mesh (built once)."""
+        return make_intersector(self.mesh)
+
+    def summary(self) -> dict:
+        ext = self.mesh.bounds[1] - self.mesh.bounds[0]
+        return {"name": self.name, "kind": self.kind, "faces": int(len(self.mesh.faces)),
+                "size_m": [round(float(e), 1) for e in ext], "scale_S": round(self.scale, 2),
+                "grid": list(self.grid_shape), "settings": self.settings_source}
+
+
+def make_intersector(mesh: trimesh.Trimesh):
+    """trimesh's embree ray caster (embreex); never the pure-Python fallback."""
+    from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+    return RayMeshIntersector(mesh)
+
+
+# ------------------------------------------------------------------------------------------- lookup
+
+
+def bundled_scenes() -> list[str]:
+    """Names of the scenes shipped inside the package."""
+    return sorted(p.stem for p in BUNDLED_DIR.glob("*") if p.suffix.lower() in MESH_SUFFIXES)
+
+
+def _mesh_in(folder: Path, name: str) -> Path | None:
+    for suffix in MESH_SUFFIXES:
+        p = folder / f"{name}{suffix}"
+        if p.is_file():
+            return p
+    sub = folder / name
+    if sub.is_dir():  # Macarons layout: one folder per scene holding a mesh and settings.json
+        meshes = sorted(p for p in sub.iterdir() if p.suffix.lower() in MESH_SUFFIXES)
+        if len(meshes) == 1:
+            return meshes[0]
+        if len(meshes) > 1:
+            raise ValueError(f"scene folder {sub} holds several meshes {[m.name for m in meshes]}; "
+                             "pass the mesh path itself")
+    return None
+
+
+def find_scene(name_or_path: str | os.PathLike, scenes_dir: str | os.PathLike | None = None) -> Path:
+    """Resolve a scene name or mesh path to a mesh file.
+
+    Raises FileNotFoundError for a path that does not exist and ValueError for an unknown name.
+    """
+    s = str(name_or_path)
+    p = Path(s).expanduser()
+    looks_like_path = (os.sep in s or p.suffix.lower() in MESH_SUFFIXES or s.startswith("."))
+    if p.is_file():
+        return p
+    if p.is_dir():
+        found = _mesh_in(p.parent, p.name)
+        if found is not None:
+            return found
+        raise FileNotFoundError(f"no mesh file ({', '.join(MESH_SUFFIXES)}) in scene folder {p}")
+    if looks_like_path:
+        raise FileNotFoundError(f"mesh file not found: {p}")
+    folders = [Path(d) for d in (scenes_dir, os.environ.get("MAGIJAX_SCENES")) if d] + [BUNDLED_DIR]
+    for folder in folders:
+        if folder.is_dir():
+            found = _mesh_in(folder, s)
+            if found is not None:
+                return found
+    raise ValueError(f"unknown scene {s!r}: not a file, and not found in {[str(f) for f in folders]}. "
+                     f"Bundled scenes: {', '.join(bundled_scenes())}. Pass a mesh path, --scenes-dir "
+                     "or set MAGIJAX_SCENES.")
+
+
+def read_mesh(path: Path) -> trimesh.Trimesh:
+    """Read any mesh trimesh understands as one triangle mesh, with clear errors naming the path."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"mesh file not found: {path}")
+    try:
+        mesh = trimesh.load(str(path), force="mesh", process=True)
+    except Exception as e:  # trimesh raises many kinds for a bad file
+        raise ValueError(f"could not read mesh file {path}: {type(e).__name__}: {e}") from e
+    if not isinstance(mesh, trimesh.Trimesh) or len(getattr(mesh, "faces", ())) == 0:
+        raise ValueError(f"mesh file {path} holds no triangles (empty mesh); check the file or export "
+                         "it again with faces")
+    if not np.all(np.isfinite(mesh.vertices)):
+        raise ValueError(f"mesh file {path} has non-finite vertex coordinates")
+    mesh.remove_unreferenced_vertices()
+    return mesh
+
+
+def _settings_file(mesh_path: Path) -> Path | None:
+    for cand in (mesh_path.with_suffix(".json"), mesh_path.with_name(mesh_path.stem + "_settings.json"),
+                 mesh_path.with_name("settings.json")):
+        if cand.is_file():
+            return cand
+    return None
+
+
+def _read_settings(path: Path) -> dict:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"could not read scene settings {path}: {e}") from e
+    if not isinstance(data, dict):
+        raise ValueError(f"scene settings {path} must hold a JSON object")
+    return data
+
+
+def _from_macarons(data: dict, path: Path) -> dict:
+    """Convert the Macarons (Y-up) settings layout into the magijax layout (Z-up)."""
+    try:
+        sc, cam = data["scene"], data["camera"]
+        out = {"up_axis": "y",
+               "scene_box": _box_y_up_to_z_up(sc["x_min"], sc["x_max"]),
+               "camera_box": _box_y_up_to_z_up(cam["x_min"], cam["x_max"])}
+        nl, nw, nh = int(cam["pose_l"]), int(cam["pose_w"]), int(cam["pose_h"])
+        if int(cam.get("pose_n_theta", 5)) != len(ELEVATIONS_DEG) or int(cam.get("pose_n_azim", 10)) != N_AZIMUTH:
+            raise ValueError("only pose_n_theta = 5 and pose_n_azim = 10 are supported")
+        out["pose_grid"] = [nl, nh, nw]
+        starts = np.asarray(cam["start_positions"], np.int64).reshape(-1, 5)
+        out["start_poses"] = np.stack([starts[:, 0], nh - 1 - starts[:, 2], starts[:, 1],
+                                       starts[:, 3], starts[:, 4]], axis=1)
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"scene settings {path} look like the Macarons layout but are malformed: {e}") from e
+    return out
+
+
+def _box(value, what: str, path) -> np.ndarray:
+    try:
+        if isinstance(value, dict):
+            box = np.array([value["min"], value["max"]], np.float64)
+        else:
+            box = np.asarray(value, np.float64)
+        if box.shape != (2, 3) or not np.all(np.isfinite(box)) or np.any(box[1] <= box[0]):
+            raise ValueError("need finite min < max, 3 numbers each")
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{what} in {path} is invalid ({e}); expected {{'min': [x, y, z], 'max': [x, y, z]}}")
+    return box
+
+
+# -------------------------------------------------------------------------------------- derivation
+
+
+def first_hits(intersector, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ray cast along unit ``dirs [M, 3]``: (distance to the first hit, inf where none; whether the hit face
+    is a back face, i.e. its normal points along the ray)."""
+    tri = intersector.intersects_first(origins, dirs)
+    dist = np.full(len(origins), np.inf)
+    back = np.zeros(len(origins), bool)
+    hit = tri >= 0
+    if hit.any():
+        mesh = intersector.mesh
+        n = mesh.face_normals[tri[hit]]
+        p0 = mesh.triangles[tri[hit], 0]
+        denom = np.einsum("ij,ij->i", n, dirs[hit])
+        t = np.einsum("ij,ij->i", n, p0 - origins[hit]) / np.where(np.abs(denom) < 1e-12, 1e-12, denom)
+        dist[hit] = np.abs(t)
+        back[hit] = denom > 0
+    return dist, back
+
+
+_AXES = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], np.float64)
+
+
+def _axis_hits(intersector, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``[M, 6]`` hit and back-face flags of the six axis rays from each point."""
+    dist, back = first_hits(intersector, np.repeat(points, 6, axis=0), np.tile(_AXES, (len(points), 1)))
+    return np.isfinite(dist).reshape(-1, 6), back.reshape(-1, 6)
+
+
+def detect_kind(mesh: trimesh.Trimesh, intersector, seed: int = 0) -> str:
+    """"indoor" when the mesh, seen from outside its bounds, mostly shows back faces.
+
+    Indoor meshes (rooms, game maps) have normals pointing into the rooms, so rays cast inward from above
+    and from the four sides first hit back faces; outdoor meshes (buildings, statues) show front faces.
+    Measured on the 17 benchmark meshes: back-face share 0.87-1.0 for the game maps, <= 0.27 otherwise.
+    """
+    lo, hi = mesh.bounds
+    rng = np.random.default_rng(seed)
+    n = 256
+    origins, dirs = [], []
+    for axis, sign in ((2, 1), (0, 1), (0, -1), (1, 1), (1, -1)):
+        pts = lo + rng.random((n, 3)) * (hi - lo)
+        pts[:, axis] = hi[axis] + 1.0 if sign > 0 else lo[axis] - 1.0
+        d = np.zeros((n, 3))
+        d[:, axis] = -sign
+        origins.append(pts)
+        dirs.append(d)
+    dist, back = first_hits(intersector, np.concatenate(origins), np.concatenate(dirs))
+    hit = np.isfinite(dist)
+    return "indoor" if hit.any() and back[hit].mean() > 0.5 else "outdoor"
+
+
+def _surface_kdtree(mesh: trimesh.Trimesh, spacing: float):
+    from scipy.spatial import cKDTree
+
+    n = int(np.clip(mesh.area / max(spacing, 1e-9) ** 2, 2_000, 400_000))
+    pts, _ = trimesh.sample.sample_surface(mesh, n, seed=0)
+    return cKDTree(np.concatenate([pts, mesh.vertices]))
+
+
+def clear_of_geometry(scene_like, points: np.ndarray, clearance: float) -> np.ndarray:
+    """``[M]`` bool: points at least ``clearance`` from the surface (dense surface samples; their spacing is
+    far below the clearance) and, for outdoor scenes, not enclosed by geometry; indoor points must be
+    inside a room (not in the void around or between rooms)."""
+    mesh, intersector, kind = scene_like
+    tree = _surface_kdtree(mesh, clearance / 4.0)
+    far = tree.query(points, k=1)[0] >= clearance
+    hit, back = _axis_hits(intersector, points)
+    if kind == "indoor":  # inside a room: walls, floor and ceiling all around, seen from their front
+        return far & hit.all(axis=1) & ~back.any(axis=1)
+    inside = hit.all(axis=1)
+    if mesh.is_watertight:
+        inside |= mesh.contains(points)
+    return far & ~inside
+
+
+def derive_settings(mesh: trimesh.Trimesh, intersector, given: dict, seed: int = 0) -> dict:
+    """Fill every setting not in ``given`` from the mesh bounds (see the module docstring)."""
+    out = dict(given)
+    lo, hi = mesh.bounds
+    scene_box = out.get("scene_box")
+    if scene_box is None:
+        scene_box = np.stack([lo, hi]).astype(np.float64)
+    out["scene_box"] = scene_box
+    S = float(np.mean(scene_box[1] - scene_box[0]))
+    kind = out.get("kind") or detect_kind(mesh, intersector, seed)
+    if kind not in ("outdoor", "indoor"):
+        raise ValueError(f"scene kind must be 'outdoor' or 'indoor', got {kind!r}")
+    out["kind"] = kind
+    clearance = float(out.get("ground_clearance", max(MIN_CLEARANCE_M, CLEARANCE_FRACTION * S)))
+    out["ground_clearance"] = clearance
+    if out.get("camera_box") is None:
+        if kind == "outdoor":
+            m = CAMERA_MARGIN_FRACTION * S
+            cam_lo = scene_box[0] - np.array([m, m, 0.0])
+            cam_lo[2] = scene_box[0][2] + clearance
+            cam_hi = scene_box[1] + m
+        else:
+            cam_lo = scene_box[0] + clearance
+            cam_hi = scene_box[1] - clearance
+        out["camera_box"] = np.stack([cam_lo, np.maximum(cam_hi, cam_lo + 1e-3)])
+    cam_box = out["camera_box"]
+    if out.get("pose_grid") is None:
+        cell = S / CELLS_PER_S[kind]
+        ext = cam_box[1] - cam_box[0]
+        out["pose_grid"] = [int(np.clip(round(e / cell), 1, MAX_CELLS_PER_AXIS)) for e in ext]
+    grid = np.asarray(out["pose_grid"], np.int64)
+    if grid.shape != (3,) or np.any(grid < 1):
+        raise ValueError(f"pose_grid must be 3 positive integers, got {out['pose_grid']}")
+    if out.get("start_poses") is None:
+        out["start_poses"] = _derive_starts(mesh, intersector, kind, cam_box, grid, scene_box, clearance, seed)
+    starts = np.asarray(out["start_poses"], np.int64).reshape(-1, 5)
+    limits = np.array([*grid, len(ELEVATIONS_DEG), N_AZIMUTH])
+    if len(starts) == 0 or np.any(starts < 0) or np.any(starts >= limits):
+        raise ValueError(f"start_poses must be grid indices below {limits.tolist()}, got {starts.tolist()}")
+    out["start_poses"] = starts
+    return out
+
+
+def _derive_starts(mesh, intersector, kind, cam_box, grid, scene_box, clearance, seed) -> np.ndarray:
+    cell = (cam_box[1] - cam_box[0]) / grid
+    idx = np.stack(np.meshgrid(*[np.arange(n) for n in grid], indexing="ij"), -1).reshape(-1, 3)
+    pos = cam_box[0] + (idx + 0.5) * cell
+    ok = clear_of_geometry((mesh, intersector, kind), pos, max(clearance, 0.25 * float(cell.min())))
+    free = np.flatnonzero(ok)
+    if len(free) == 0:
+        raise ValueError("no pose-grid cell of the camera box is clear of geometry; give camera_box / "
+                         "start_poses in the scene's settings JSON")
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(free)
+    centre = 0.5 * (scene_box[0] + scene_box[1])
+    azim_step = 360.0 / N_AZIMUTH
+    starts = []
+    for j in range(N_START_POSES):  # fewer free cells than starts: reuse cells with other headings
+        c, turn = order[j % len(order)], j // len(order)
+        p = pos[c]
+        if kind == "outdoor":  # face the scene centre, level
+            d = centre - p
+            ia = (int(np.round(np.degrees(np.arctan2(d[1], d[0])) / azim_step)) + 3 * turn) % N_AZIMUTH
+        else:  # look down the longest free horizontal direction (the next longest on reuse)
+            a = np.radians(np.arange(N_AZIMUTH) * azim_step)
+            dirs = np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], 1)
+            dist, _ = first_hits(intersector, np.repeat(p[None], N_AZIMUTH, 0), dirs)
+            ia = int(np.argsort(-np.minimum(dist, 1e9), kind="stable")[turn % N_AZIMUTH])
+        starts.append([*idx[c], ELEVATIONS_DEG.index(0.0), ia])
+    return np.asarray(starts, np.int64)
+
+
+# -------------------------------------------------------------------------------------------- load
+
+
+def load_scene(name_or_path: str | os.PathLike, scenes_dir: str | os.PathLike | None = None,
+               seed: int = 0) -> Scene:
+    """Load a scene by bundled name, by name in ``scenes_dir`` / ``$MAGIJAX_SCENES``, or from a mesh path.
+
+    ``seed`` only affects derived settings (start poses); settings from JSON are used as they are.
+    """
+    path = find_scene(name_or_path, scenes_dir)
+    mesh = read_mesh(path)
+    settings_path = _settings_file(path)
+    given, source = {}, "derived"
+    if settings_path is not None:
+        raw = _read_settings(settings_path)
+        if "camera" in raw and "scene" in raw:
+            given, source = _from_macarons(raw, settings_path), "macarons"
+        else:
+            given, source = dict(raw), "json"
+            for key in ("scene_box", "camera_box"):
+                if key in given:
+                    given[key] = _box(given[key], key, settings_path)
+            if given.get("up_axis", "z") == "y":
+                for key in ("scene_box", "camera_box"):
+                    if key in given:
+                        given[key] = _box_y_up_to_z_up(*given[key])
+            elif given.get("up_axis", "z") != "z":
+                raise ValueError(f"up_axis in {settings_path} must be 'z' or 'y'")
+    if given.get("up_axis") == "y":  # a proper rotation: face winding and normals stay consistent
+        mesh.vertices = _y_up_to_z_up(mesh.vertices)
+    scene_box = given.get("scene_box")
+    if scene_box is not None and not np.any(np.all((mesh.vertices >= scene_box[0]) &
+                                                   (mesh.vertices <= scene_box[1]), axis=1)):
+        raise ValueError(f"scene_box of {settings_path} contains no vertex of {path}")
+    intersector = make_intersector(mesh)
+    s = derive_settings(mesh, intersector, given, seed)
+    settings = {"kind": s["kind"], "scene_box": {"min": s["scene_box"][0].tolist(), "max": s["scene_box"][1].tolist()},
+                "camera_box": {"min": s["camera_box"][0].tolist(), "max": s["camera_box"][1].tolist()},
+                "pose_grid": [int(v) for v in s["pose_grid"]], "start_poses": s["start_poses"].tolist(),
+                "ground_clearance": s["ground_clearance"]}
+    scene = Scene(name=path.stem, path=path, mesh=mesh,
+                  kind=s["kind"], scene_box=s["scene_box"], camera_box=s["camera_box"],
+                  grid_shape=tuple(int(v) for v in s["pose_grid"]), start_indices=s["start_poses"],
+                  ground_clearance=s["ground_clearance"], settings_source=source, settings=settings)
+    scene.__dict__["intersector"] = intersector  # reuse the caster built for derivation
+    return scene

@@ -1,0 +1,118 @@
+"""The simulated depth camera: exact depth (and shaded RGB) of the true mesh by ray casting.
+
+Host-side (numpy + trimesh's embree ray caster, embreex). The planner never calls this: it only sees what
+the sensor returned. Embree finds the first triangle along each pixel ray (in float32); the depth is then
+recomputed in float64 as the exact intersection with that triangle's plane, so it is exact up to float64
+rounding wherever embree picked the right triangle.
+
+Depth is z-depth in the OpenCV camera frame (distance along the optical axis, not along the ray), 0 where the
+ray hits nothing or the hit lies beyond ``max_range``.
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+from .camera import Camera, depth_to_points
+from .scene import Scene
+
+DEFAULT_MAX_RANGE_FRACTION = 3.0  # max range = this x S unless given
+AMBIENT = 0.25
+DEFAULT_ALBEDO = np.array([0.8, 0.8, 0.8])
+
+
+def _as_poses(c2w) -> tuple[np.ndarray, bool]:
+    c2w = np.asarray(c2w, np.float64)
+    single = c2w.ndim == 2
+    c2w = c2w.reshape(-1, 4, 4)
+    if c2w.shape[1:] != (4, 4):
+        raise ValueError(f"c2w must be [4, 4] or [B, 4, 4], got {np.shape(c2w)}")
+    if not np.all(np.isfinite(c2w)):
+        raise ValueError("c2w contains NaN or inf; a pose must be finite")
+    return c2w, single
+
+
+def _face_albedo(scene: Scene) -> np.ndarray:
+    """``[F, 3]`` face colours in [0, 1]: the mesh's own colours where it has them, else light grey."""
+    mesh = scene.mesh
+    visual = getattr(mesh, "visual", None)
+    try:
+        if visual is not None and visual.kind in ("face", "vertex"):
+            return np.asarray(visual.face_colors[:, :3], np.float64) / 255.0
+    except Exception:  # texture visuals and exotic materials: fall back to grey
+        pass
+    return np.broadcast_to(DEFAULT_ALBEDO, (len(mesh.faces), 3))
+
+
+def cast(scene: Scene, cam: Camera, c2w) -> tuple[np.ndarray, np.ndarray]:
+    """Cast one ray per pixel for each pose, all poses in one embree call.
+
+    Args:
+      c2w: ``[B, 4, 4]`` poses.
+    Returns:
+      ``depth: [B, H, W]`` float64 z-depth (inf where nothing is hit) and ``tri: [B, H, W]`` hit face index
+      (-1 where nothing is hit).
+    """
+    dirs_cam = np.asarray(cam.pixel_directions(), np.float64).reshape(-1, 3)  # z = 1
+    rot, origin = c2w[:, :3, :3], c2w[:, :3, 3]
+    dirs = np.einsum("bij,pj->bpi", rot, dirs_cam).reshape(-1, 3)
+    origins = np.repeat(origin, len(dirs_cam), axis=0)
+    tri = scene.intersector.intersects_first(origins, dirs / np.linalg.norm(dirs, axis=1, keepdims=True))
+    depth = np.full(len(dirs), np.inf)
+    hit = np.flatnonzero(tri >= 0)
+    if len(hit):
+        n = scene.mesh.face_normals[tri[hit]]
+        p0 = scene.mesh.triangles[tri[hit], 0]
+        denom = np.einsum("ij,ij->i", n, dirs[hit])
+        num = np.einsum("ij,ij->i", n, p0 - origins[hit])
+        # dirs have unit camera-z, so the ray parameter is the z-depth; guard grazing hits (denom ~ 0)
+        t = num / np.where(np.abs(denom) < 1e-12, np.copysign(1e-12, denom), denom)
+        depth[hit] = np.where(t > 0, t, np.inf)
+    shape = (len(c2w), cam.height, cam.width)
+    return depth.reshape(shape), tri.reshape(shape)
+
+
+def capture_depth(scene: Scene, cam: Camera, c2w, max_range: float | None = None,
+                  return_rgb: bool = False):
+    """Exact z-depth of the true mesh seen from ``c2w``.
+
+    Args:
+      scene: the scene (its true mesh is ray cast).
+      cam: intrinsics; one ray through each pixel centre.
+      c2w: ``[4, 4]`` or ``[B, 4, 4]`` camera-to-world poses; many poses go to embree in one call.
+      max_range: metres; hits farther than this read 0. Default ``3 S``.
+      return_rgb: also return a shaded image.
+    Returns:
+      ``depth: [H, W]`` (or ``[B, H, W]``) float32 metres, 0 = no hit; with ``return_rgb`` also
+      ``rgb: [H, W, 3]`` (or ``[B, H, W, 3]``) float32 in [0, 1]: Lambert shading of face colours under a
+      headlight, ``albedo * (0.25 + 0.75 |n . view|)``, black where nothing is hit.
+    """
+    poses, single = _as_poses(c2w)
+    if max_range is None:
+        max_range = DEFAULT_MAX_RANGE_FRACTION * scene.scale
+    depth, tri = cast(scene, cam, poses)
+    keep = np.isfinite(depth) & (depth <= max_range)
+    out = np.where(keep, depth, 0.0).astype(np.float32)
+    if not return_rgb:
+        return out[0] if single else out
+    dirs_cam = np.asarray(cam.pixel_directions(), np.float64)
+    view = np.einsum("bij,hwj->bhwi", poses[:, :3, :3], dirs_cam)
+    view /= np.linalg.norm(view, axis=-1, keepdims=True)
+    t = np.where(keep, tri, 0)
+    normals = scene.mesh.face_normals[t]
+    shade = AMBIENT + (1.0 - AMBIENT) * np.abs(np.einsum("...i,...i->...", normals, view))
+    rgb = (_face_albedo(scene)[t] * shade[..., None] * keep[..., None]).astype(np.float32)
+    return (out[0], rgb[0]) if single else (out, rgb)
+
+
+def backproject(cam: Camera, c2w, depth) -> np.ndarray:
+    """World points ``[M, 3]`` (float32) of the pixels with depth > 0 of one or many depth maps.
+
+    Args:
+      c2w: ``[4, 4]`` or ``[B, 4, 4]``; depth: ``[H, W]`` or ``[B, H, W]`` z-depth.
+    """
+    poses, _ = _as_poses(c2w)
+    depth = np.asarray(depth, np.float32).reshape(len(poses), cam.height, cam.width)
+    pts, valid = jax.vmap(depth_to_points, (None, 0, 0))(cam, poses.astype(np.float32), depth)
+    return np.asarray(pts).reshape(-1, 3)[np.asarray(valid).reshape(-1)]
