@@ -11,6 +11,8 @@ ray hits nothing or the hit lies beyond ``max_range``.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import numpy as np
 
@@ -24,10 +26,10 @@ DEFAULT_ALBEDO = np.array([0.8, 0.8, 0.8])
 
 def _as_poses(c2w) -> tuple[np.ndarray, bool]:
     c2w = np.asarray(c2w, np.float64)
+    if c2w.ndim not in (2, 3) or c2w.shape[-2:] != (4, 4):
+        raise ValueError(f"c2w must be [4, 4] or [B, 4, 4], got shape {c2w.shape}")
     single = c2w.ndim == 2
     c2w = c2w.reshape(-1, 4, 4)
-    if c2w.shape[1:] != (4, 4):
-        raise ValueError(f"c2w must be [4, 4] or [B, 4, 4], got {np.shape(c2w)}")
     if not np.all(np.isfinite(c2w)):
         raise ValueError("c2w contains NaN or inf; a pose must be finite")
     return c2w, single
@@ -45,6 +47,19 @@ def _face_albedo(scene: Scene) -> np.ndarray:
     return np.broadcast_to(DEFAULT_ALBEDO, (len(mesh.faces), 3))
 
 
+@functools.lru_cache(maxsize=16)
+def _pixel_directions(height: int, width: int, fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    """``[H*W, 3]`` float64 camera-frame directions with z = 1 (cached: the same camera every step)."""
+    cam = Camera(fx=fx, fy=fy, cx=cx, cy=cy, height=height, width=width)
+    dirs = np.asarray(cam.pixel_directions(), np.float64).reshape(-1, 3)
+    dirs.setflags(write=False)
+    return dirs
+
+
+def _camera_directions(cam: Camera) -> np.ndarray:
+    return _pixel_directions(cam.height, cam.width, float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy))
+
+
 def cast(scene: Scene, cam: Camera, c2w) -> tuple[np.ndarray, np.ndarray]:
     """Cast one ray per pixel for each pose, all poses in one embree call.
 
@@ -54,18 +69,18 @@ def cast(scene: Scene, cam: Camera, c2w) -> tuple[np.ndarray, np.ndarray]:
       ``depth: [B, H, W]`` float64 z-depth (inf where nothing is hit) and ``tri: [B, H, W]`` hit face index
       (-1 where nothing is hit).
     """
-    dirs_cam = np.asarray(cam.pixel_directions(), np.float64).reshape(-1, 3)  # z = 1
+    dirs_cam = _camera_directions(cam)  # z = 1
     rot, origin = c2w[:, :3, :3], c2w[:, :3, 3]
-    dirs = np.einsum("bij,pj->bpi", rot, dirs_cam).reshape(-1, 3)
+    dirs = np.matmul(dirs_cam[None], np.swapaxes(rot, 1, 2)).reshape(-1, 3)  # matmul: einsum is 5x slower
     origins = np.repeat(origin, len(dirs_cam), axis=0)
-    tri = scene.intersector.intersects_first(origins, dirs / np.linalg.norm(dirs, axis=1, keepdims=True))
+    tri = scene.intersector.intersects_first(origins, dirs)  # it normalises the directions itself
     depth = np.full(len(dirs), np.inf)
     hit = np.flatnonzero(tri >= 0)
     if len(hit):
         n = scene.mesh.face_normals[tri[hit]]
         p0 = scene.mesh.triangles[tri[hit], 0]
-        denom = np.einsum("ij,ij->i", n, dirs[hit])
-        num = np.einsum("ij,ij->i", n, p0 - origins[hit])
+        denom = (n * dirs[hit]).sum(axis=1)
+        num = (n * (p0 - origins[hit])).sum(axis=1)
         # dirs have unit camera-z, so the ray parameter is the z-depth; guard grazing hits (denom ~ 0)
         t = num / np.where(np.abs(denom) < 1e-12, np.copysign(1e-12, denom), denom)
         depth[hit] = np.where(t > 0, t, np.inf)
@@ -96,7 +111,7 @@ def capture_depth(scene: Scene, cam: Camera, c2w, max_range: float | None = None
     out = np.where(keep, depth, 0.0).astype(np.float32)
     if not return_rgb:
         return out[0] if single else out
-    dirs_cam = np.asarray(cam.pixel_directions(), np.float64)
+    dirs_cam = _camera_directions(cam).reshape(cam.height, cam.width, 3)
     view = np.einsum("bij,hwj->bhwi", poses[:, :3, :3], dirs_cam)
     view /= np.linalg.norm(view, axis=-1, keepdims=True)
     t = np.where(keep, tri, 0)

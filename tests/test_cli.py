@@ -1,0 +1,33 @@
+import json
+
+import numpy as np
+
+from magijax.cli import main
+from magijax.metrics import CoverageTracker, surface_samples
+
+
+def test_scenes_lists_bundled(capsys):
+    assert main(["scenes"]) == 0
+    out = capsys.readouterr().out
+    row = next(line for line in out.splitlines() if line.startswith("vizdoom_my_way_home"))
+    assert "indoor" in row and " 304 " in row
+
+
+def test_capture_writes_outputs_consistent_with_metrics(tmp_path, castle):
+    out = tmp_path / "cap"
+    assert main(["capture", "--scene", "castle_60m", "--height", "24", "--width", "40", "--samples", "5000",
+                 "--out", str(out)]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["views"] == 5 and len(m["coverage"]) == 5
+    assert all(b >= a for a, b in zip(m["coverage"], m["coverage"][1:]))
+    import trimesh
+
+    cloud = np.asarray(trimesh.load(out / "reconstruction.ply").vertices)
+    tracker = CoverageTracker(surface_samples(castle, 5000, seed=0), 0.0136 * castle.scale)
+    assert tracker.update(cloud) == m["final_coverage"]
+    assert (out / "rgb_00.png").is_file() and (out / "depth_04.png").is_file()
+
+
+def test_errors_are_reported_not_raised(capsys, tmp_path):
+    assert main(["capture", "--scene", str(tmp_path / "missing.ply"), "--out", str(tmp_path)]) == 2
+    assert "missing.ply" in capsys.readouterr().err
