@@ -131,3 +131,27 @@ def backproject(cam: Camera, c2w, depth) -> np.ndarray:
     depth = np.asarray(depth, np.float32).reshape(len(poses), cam.height, cam.width)
     pts, valid = jax.vmap(depth_to_points, (None, 0, 0))(cam, poses.astype(np.float32), depth)
     return np.asarray(pts).reshape(-1, 3)[np.asarray(valid).reshape(-1)]
+
+
+def segment_hits_mesh(scene: Scene, start, end, margin: float = 0.0) -> np.ndarray:
+    """Whether the straight move ``start -> end`` (``[M, 3]`` each, or ``[3]``) meets the true mesh.
+
+    The simulator's collision check (never used by the planner): a move is blocked when the first surface
+    along the segment lies closer than ``|end - start| + margin``, so a pose never ends inside geometry or
+    within ``margin`` of a surface straight ahead. Zero-length moves (pure rotations) are never blocked.
+    Returns ``[M]`` bool (or a bool for ``[3]`` inputs).
+    """
+    from .scene import first_hits
+
+    p0 = np.atleast_2d(np.asarray(start, np.float64))
+    p1 = np.atleast_2d(np.asarray(end, np.float64))
+    if p0.shape != p1.shape or p0.shape[1] != 3:
+        raise ValueError(f"start and end must both be [M, 3], got {p0.shape} and {p1.shape}")
+    delta = p1 - p0
+    length = np.linalg.norm(delta, axis=1)
+    moving = length > 0
+    blocked = np.zeros(len(p0), bool)
+    if moving.any():
+        dist, _ = first_hits(scene.intersector, p0[moving], delta[moving] / length[moving, None])
+        blocked[moving] = dist < length[moving] + margin
+    return blocked if np.ndim(start) > 1 else bool(blocked[0])

@@ -112,3 +112,16 @@ def test_embree_backend_is_used(castle):
 
     assert isinstance(castle.intersector, RayMeshIntersector)
     assert isinstance(make_intersector(castle.mesh), RayMeshIntersector)
+
+
+def test_segment_hits_mesh_against_a_plane():
+    from magijax.sensor import segment_hits_mesh
+
+    scene = scene_of(square_mesh(10.0))  # z = 0
+    start = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [20.0, 0.0, 1.0], [1.0, 1.0, 1.0]])
+    end = np.array([[0.0, 0.0, -1.0], [0.0, 0.0, 0.5], [3.0, 0.0, 1.0], [20.0, 0.0, -1.0], [1.0, 1.0, 1.0]])
+    # through the plane; stops 0.5 above it (blocked only with a margin above 0.5); parallel to it; beside the
+    # square; a pure rotation
+    assert segment_hits_mesh(scene, start, end).tolist() == [True, False, False, False, False]
+    assert segment_hits_mesh(scene, start, end, margin=0.6).tolist() == [True, True, False, False, False]
+    assert segment_hits_mesh(scene, start[0], end[0]) is True
