@@ -1,5 +1,6 @@
 """The `magijax` command.
 
+    magijax explore                      run one exploration episode on a bundled scene (magician, cpu preset)
     magijax scenes                       list bundled scenes (and those in --scenes-dir / $MAGIJAX_SCENES)
     magijax capture --scene castle_60m   capture exact depth + RGB from the scene's start poses, report coverage
 """
@@ -83,6 +84,38 @@ def cmd_capture(args) -> int:
     return 0
 
 
+def cmd_explore(args) -> int:
+    from .explore import explore
+    from .metrics import surface_samples
+    from .report import plot_coverage, plot_trajectory, write_metrics, write_nerfstudio, write_point_cloud
+    from .scene import load_scene
+
+    scene = load_scene(args.scene, scenes_dir=args.scenes_dir)
+    out = Path(args.out) if args.out else Path("runs") / f"{scene.name}_{args.policy}_seed{args.seed}"
+    out.mkdir(parents=True, exist_ok=True)
+    overrides = {k: v for k, v in (("n_beams", args.nb), ("horizon", args.nd), ("replan_every", args.nf),
+                                   ("occupancy", args.occupancy)) if v is not None}
+    ep = explore(scene, args.policy, steps=args.steps, seed=args.seed, start=args.start, preset=args.preset,
+                 progress=not args.quiet, keep_frames=args.export == "nerfstudio", **overrides)
+    write_metrics(out / "metrics.json", ep.metrics())
+    title = f"{scene.name}, {args.policy}, seed {args.seed}"
+    plot_coverage(out / "coverage.png", ep.coverage, ep.auc, title)
+    plot_trajectory(out / "trajectory.png", surface_samples(scene, 20_000, seed=0), ep.c2w, title,
+                    box=scene.camera_box)
+    write_point_cloud(out / "reconstruction.ply", ep.points)
+    if args.export == "nerfstudio":
+        from .camera import Camera
+
+        cfg = ep.config
+        cam = Camera.from_fov(cfg["sensor_height"], cfg["sensor_width"], cfg["fov_y_deg"])
+        rgb = np.stack([f[0] for f in ep.frames])
+        depth = np.stack([f[1] for f in ep.frames])
+        write_nerfstudio(out / "nerfstudio", cam, ep.c2w, rgb, depth)
+    print(f"{scene.name} {args.policy} seed {args.seed}: final coverage {ep.final_coverage:.4f}, AUC {ep.auc:.4f}, "
+          f"{ep.refusals} refused moves, {ep.wall_s:.1f} s (compile {ep.compile_s:.1f} s); wrote {out}/")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="magijax", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -91,6 +124,22 @@ def build_parser() -> argparse.ArgumentParser:
     common.add_argument("--scenes-dir", default=None, help="extra folder of scenes (also $MAGIJAX_SCENES)")
 
     sub.add_parser("scenes", parents=[common], help="list scenes")
+
+    e = sub.add_parser("explore", parents=[common], help="run one exploration episode")
+    e.add_argument("--scene", default="castle_60m", help="bundled name or mesh path")
+    e.add_argument("--mesh", dest="scene", help="alias of --scene for a mesh path")
+    e.add_argument("--policy", default="magician", choices=["magician", "greedy", "random", "frontier"])
+    e.add_argument("--steps", type=int, default=100)
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--start", type=int, default=None, help="start pose index (default: seed modulo 5)")
+    e.add_argument("--preset", default="cpu", choices=["cpu", "paper", "tiny"])
+    e.add_argument("--nb", type=int, default=None, help="beams N_b")
+    e.add_argument("--nd", type=int, default=None, help="look-ahead moves N_d")
+    e.add_argument("--nf", type=int, default=None, help="moves executed between replans N_f")
+    e.add_argument("--occupancy", default=None, choices=["learned", "carving", "oracle"])
+    e.add_argument("--export", default=None, choices=["nerfstudio"], help="also write the frames for nerfstudio")
+    e.add_argument("--quiet", action="store_true", help="no progress bar")
+    e.add_argument("--out", default=None, help="output folder (default runs/SCENE_POLICY_seedS)")
 
     c = sub.add_parser("capture", parents=[common], help="capture depth + RGB from the start poses")
     c.add_argument("--scene", default="castle_60m", help="bundled name or mesh path")
@@ -107,7 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return {"scenes": cmd_scenes, "capture": cmd_capture}[args.command](args)
+        return {"scenes": cmd_scenes, "capture": cmd_capture, "explore": cmd_explore}[args.command](args)
     except (FileNotFoundError, ValueError) as e:
         print(f"magijax: error: {e}", file=sys.stderr)
         return 2

@@ -58,7 +58,9 @@ def plot_trajectory(path: Path, surface: np.ndarray, c2w: np.ndarray, title: str
     surface = np.asarray(surface)
     pos = np.asarray(c2w)[:, :3, 3]
     fig, ax = plt.subplots(figsize=(5.5, 5.5), dpi=120)
-    ax.scatter(surface[:, 0], surface[:, 1], s=0.3, c=surface[:, 2], cmap="Greys", alpha=0.5, linewidths=0)
+    z = surface[:, 2] if len(surface) else np.zeros(1)
+    ax.scatter(surface[:, 0], surface[:, 1], s=0.6, c=surface[:, 2], cmap="Greys", alpha=0.6, linewidths=0,
+               vmin=z.min() - 0.6 * np.ptp(z), vmax=z.max())
     if len(pos) > 1:
         seg = np.stack([pos[:-1, :2], pos[1:, :2]], axis=1)
         lc = LineCollection(seg, cmap="viridis_r", linewidths=2.0)

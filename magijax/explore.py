@@ -1,0 +1,328 @@
+"""The closed perception-planning-action loop of the paper (one episode).
+
+Each step t = 0 .. steps:
+1. capture exact depth at the current pose (`sensor.capture_depth`): once at the sensor resolution for the
+   coverage metric, once at the planning resolution for the map;
+2. back-project and update coverage (`metrics.CoverageTracker`) and the reconstruction;
+3. update the on-device map (`occupancy.mapping.update_map`: surface buffer, camera history, carving of the
+   proxies) and mark the Gaussians the real view observes (`gain.mark_observed` with the real depth);
+4. (t < steps) choose the next move with the policy: the beam-search policies call the jitted `plan_step`
+   every N_f steps (occupancy refresh -> Gaussian opacities -> beam search) and execute its first N_f moves;
+5. execute it. The simulator refuses a move whose segment meets the true mesh (`sensor.segment_hits_mesh`,
+   with a margin of half the ground clearance): the agent stays, the step still counts, the refusal is
+   counted, and a beam-search policy replans at once.
+
+``coverage[t]`` is the coverage after the capture at step t, so an episode of ``steps`` moves has ``steps + 1``
+values and its AUC (`metrics.auc`) is the trapezoid over them divided by ``steps``.
+
+Everything on device (map update, occupancy, planning, random and frontier moves) is jitted once per
+episode configuration; host work is the sensor, the coverage metric and bookkeeping.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from .actions import scene_action_space
+from .camera import Camera
+from .gain import mark_observed
+from .gaussians import Gaussians, radii_from_knn, sample_proxies
+from .metrics import CoverageTracker, auc as auc_of
+from .occupancy.mapping import MapState, carving_probability, init_map, update_map
+from .planner import PlannerConfig, PlanState, make_plan_step
+from .policies import NO_ACTION, check_policy, frontier_action, proxy_neighbours, random_action
+from .scene import Scene, load_scene
+from .sensor import DEFAULT_MAX_RANGE_FRACTION, backproject, capture_depth, segment_hits_mesh
+
+OCCUPANCY_BACKENDS = ("learned", "carving", "oracle")
+
+
+@dataclasses.dataclass(frozen=True)
+class ExploreConfig:
+    """Settings of one episode; the presets are `PRESETS`. Lengths are scale-free where possible.
+
+    Attributes:
+      plan_height, plan_width: planning image (the renderer's size).
+      sensor_height, sensor_width: the depth camera used for the coverage metric.
+      fov_y_deg: vertical field of view of both.
+      n_proxies: Imagined Gaussians (proxy points sampled in the scene box).
+      n_beams, horizon, replan_every: N_b, N_d, N_f of the beam search (greedy forces 1, 1, 1).
+      occupancy: "learned", "carving" or "oracle".
+      tolerance_radii: mark_observed / carving tolerance, in median proxy radii.
+      safety_radii: planner collision radius, in median proxy radii.
+      surface_capacity, points_per_view: the map's surface buffer.
+      n_samples: true-surface samples of the coverage metric.
+      mode: renderer mode (None = `render`'s default).
+    """
+
+    plan_height: int = 64
+    plan_width: int = 112
+    sensor_height: int = 128
+    sensor_width: int = 228
+    fov_y_deg: float = 60.0
+    n_proxies: int = 20_000
+    n_beams: int = 10
+    horizon: int = 10
+    replan_every: int = 1
+    occupancy: str = "carving"
+    tolerance_radii: float = 2.0
+    safety_radii: float = 2.0
+    surface_capacity: int = 16_384
+    points_per_view: int = 512
+    n_samples: int = 100_000
+    mode: str | None = None
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+PRESETS = {
+    "cpu": ExploreConfig(),
+    "paper": ExploreConfig(plan_height=256, plan_width=456, sensor_height=256, sensor_width=456,
+                           n_proxies=800_000, surface_capacity=65_536, points_per_view=2048),
+    # small sizes for tests and smoke runs
+    "tiny": ExploreConfig(plan_height=24, plan_width=40, sensor_height=24, sensor_width=40, n_proxies=2_000,
+                          n_beams=3, horizon=3, surface_capacity=2048, points_per_view=128, n_samples=5_000),
+}
+
+
+@dataclasses.dataclass
+class Episode:
+    """What one episode did.
+
+    Attributes:
+      coverage: ``[steps + 1]`` coverage after each capture.  auc, final_coverage: floats.
+      c2w: ``[steps + 1, 4, 4]`` executed poses.  actions: ``[steps]`` int (-1 = none valid).
+      gains: ``[steps]`` imagined gain of each executed move as planned (0 for random / frontier).
+      refused: ``[steps]`` bool, the simulator refused the move.  refusals: their count.
+      step_s, plan_s: ``[steps + 1]`` wall seconds of each whole step and of its decision.
+      points: ``[M, 3]`` the reconstruction (every back-projected sensor point).
+    """
+
+    scene: str
+    policy: str
+    seed: int
+    start: int
+    steps: int
+    coverage: np.ndarray
+    auc: float
+    final_coverage: float
+    c2w: np.ndarray
+    actions: np.ndarray
+    gains: np.ndarray
+    refused: np.ndarray
+    refusals: int
+    step_s: np.ndarray
+    plan_s: np.ndarray
+    wall_s: float
+    compile_s: float
+    config: dict
+    points: np.ndarray = dataclasses.field(repr=False, default=None)
+
+    def metrics(self) -> dict:
+        """The metrics.json content."""
+        return {"scene": self.scene, "policy": self.policy, "seed": self.seed, "start": self.start,
+                "steps": self.steps, "final_coverage": self.final_coverage, "auc": self.auc,
+                "coverage": self.coverage.tolist(), "c2w": self.c2w.tolist(), "actions": self.actions.tolist(),
+                "gains": self.gains.tolist(), "refusals": self.refusals, "refused": self.refused.tolist(),
+                "wall_s": self.wall_s, "compile_s": self.compile_s, "plan_s": self.plan_s.tolist(),
+                "step_s": self.step_s.tolist(), "config": self.config}
+
+
+@struct.dataclass
+class Agent:
+    """On-device state of the agent: its map, its Imagined Gaussians and its pose."""
+
+    map: MapState
+    gaussians: Gaussians
+    pose: Any
+
+
+def _build(scene: Scene, cfg: ExploreConfig, policy: str, seed: int):
+    """Everything static of an episode: cameras, space, proxies, jitted functions."""
+    cam_plan = Camera.from_fov(cfg.plan_height, cfg.plan_width, cfg.fov_y_deg)
+    cam_sensor = Camera.from_fov(cfg.sensor_height, cfg.sensor_width, cfg.fov_y_deg)
+    space = scene_action_space(scene)
+    proxies = sample_proxies(scene.scene_box[0], scene.scene_box[1], cfg.n_proxies, seed=seed)
+    radii = radii_from_knn(proxies)
+    unit = float(np.median(radii))
+    tolerance = cfg.tolerance_radii * unit
+    safety = cfg.safety_radii * unit
+    max_range = DEFAULT_MAX_RANGE_FRACTION * scene.scale
+    d_th = scene.scale / 2.0
+    nb, nh, nf = (1, 1, 1) if policy == "greedy" else (cfg.n_beams, cfg.horizon, cfg.replan_every)
+    plan_cfg = PlannerConfig(cam=cam_plan, space=space, d_th=d_th, tolerance=tolerance, safety_radius=safety,
+                             max_beams=nb, max_horizon=nh, mode=cfg.mode)
+    neighbours = jnp.asarray(proxy_neighbours(proxies))
+    proxies_j = jnp.asarray(proxies)
+
+    def refresh(agent: Agent) -> Agent:
+        occ = carving_probability(agent.map.n_free, agent.map.n_surface)
+        return agent.replace(gaussians=agent.gaussians.with_occupancy(occ))
+
+    @jax.jit
+    def observe(agent: Agent, c2w, depth) -> Agent:
+        m = update_map(agent.map, cam_plan, c2w, depth, proxies_j, tolerance, max_range)
+        g = agent.gaussians
+        nov = mark_observed(g, cam_plan, c2w, depth, tolerance)
+        return agent.replace(map=m, gaussians=g.replace(novelty=nov))
+
+    plan_step = make_plan_step(plan_cfg)
+
+    @jax.jit
+    def plan(agent: Agent, key):
+        agent = refresh(agent)
+        _, p = plan_step(PlanState.create(plan_cfg, agent.gaussians, agent.pose), key)
+        return agent, p
+
+    @jax.jit
+    def act(agent: Agent, key):
+        agent = refresh(agent)
+        g = agent.gaussians
+        if policy == "random":
+            a = random_action(space, agent.pose, g, safety, key)
+        else:
+            a, _ = frontier_action(space, agent.pose, g, safety, proxies_j, agent.map.n_free,
+                                   agent.map.n_surface, neighbours, key)
+        return agent, a
+
+    agent = Agent(map=init_map(cfg.surface_capacity, 1024, cfg.n_proxies, scene.scene_box,
+                               points_per_view=cfg.points_per_view, seed=seed),
+                  gaussians=Gaussians.from_proxies(proxies, np.full(len(proxies), 0.5, np.float32), radii=radii),
+                  pose=None)
+    return dict(cam_plan=cam_plan, cam_sensor=cam_sensor, space=space, agent=agent, observe=observe,
+                plan=plan, act=act, n_f=nf, margin=0.5 * scene.ground_clearance)
+
+
+def explore(scene: Scene | str, policy: str = "magician", steps: int = 100, seed: int = 0, *,
+            start: int | None = None, preset: str = "cpu", config: ExploreConfig | None = None,
+            n_beams: int | None = None, horizon: int | None = None, replan_every: int | None = None,
+            occupancy: str | None = None, progress: bool = False, keep_frames: bool = False,
+            **overrides) -> Episode:
+    """Run one episode and return its `Episode`.
+
+    Args:
+      scene: a `Scene` or anything `load_scene` accepts.
+      policy: "magician", "greedy", "random" or "frontier".
+      steps: moves (the episode captures ``steps + 1`` views).
+      seed: seeds proxies, the map's subsampling, random moves; the start pose is ``start`` or
+        ``seed % len(scene.start_indices)``.
+      preset: "cpu" (default), "paper" or "tiny"; ``config`` replaces it; n_beams, horizon, replan_every,
+        occupancy and further ``ExploreConfig`` fields given as keywords override it.
+      progress: show a progress bar.  keep_frames: keep shaded RGB + depth of the sensor in ``ep.frames``.
+    """
+    check_policy(policy)
+    if isinstance(scene, (str, Path)):
+        scene = load_scene(scene)
+    if int(steps) < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    if config is None:
+        if preset not in PRESETS:
+            raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+        config = PRESETS[preset]
+    for k, v in (("n_beams", n_beams), ("horizon", horizon), ("replan_every", replan_every),
+                 ("occupancy", occupancy)):
+        if v is not None:
+            overrides[k] = v
+    unknown = set(overrides) - {f.name for f in dataclasses.fields(ExploreConfig)}
+    if unknown:
+        raise ValueError(f"unknown explore settings {sorted(unknown)}")
+    cfg = dataclasses.replace(config, **overrides)
+    if cfg.occupancy not in OCCUPANCY_BACKENDS:
+        raise ValueError(f"unknown occupancy backend {cfg.occupancy!r}; choose one of {OCCUPANCY_BACKENDS}")
+    if cfg.occupancy != "carving":
+        raise NotImplementedError(f"occupancy backend {cfg.occupancy!r} is not wired into explore yet")
+    steps, seed = int(steps), int(seed)
+    k_start = seed % len(scene.start_indices) if start is None else int(start)
+    if not 0 <= k_start < len(scene.start_indices):
+        raise ValueError(f"start must lie in [0, {len(scene.start_indices)}), got {start}")
+
+    t_wall = time.perf_counter()
+    b = _build(scene, cfg, policy, seed)
+    space, observe, plan_fn, act_fn = b["space"], b["observe"], b["plan"], b["act"]
+    agent = b["agent"].replace(pose=space.state(scene.start_indices[k_start]))
+    tracker = CoverageTracker.for_scene(scene, n=cfg.n_samples, seed=seed)
+    key = jax.random.PRNGKey(seed)
+
+    coverage = np.zeros(steps + 1)
+    c2w_hist = np.zeros((steps + 1, 4, 4), np.float32)
+    actions = np.full(steps, NO_ACTION, np.int64)
+    gains = np.zeros(steps, np.float32)
+    refused = np.zeros(steps, bool)
+    step_s = np.zeros(steps + 1)
+    plan_s = np.zeros(steps + 1)
+    points, frames = [], []
+    queue: list[tuple[int, float]] = []  # planned (action, gain) still to execute
+    compile_s = 0.0
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=steps + 1, desc=f"{scene.name} {policy}", unit="step")
+
+    for t in range(steps + 1):
+        t0 = time.perf_counter()
+        c2w = np.asarray(space.c2w(agent.pose))
+        c2w_hist[t] = c2w
+        if keep_frames:
+            depth_s, rgb = capture_depth(scene, b["cam_sensor"], c2w, return_rgb=True)
+            frames.append((rgb, depth_s))
+        else:
+            depth_s = capture_depth(scene, b["cam_sensor"], c2w)
+        pts = backproject(b["cam_sensor"], c2w, depth_s)
+        points.append(pts)
+        coverage[t] = tracker.update(pts)
+        depth_p = capture_depth(scene, b["cam_plan"], c2w)
+        agent = observe(agent, jnp.asarray(c2w), jnp.asarray(depth_p))
+        if t == steps:
+            step_s[t] = time.perf_counter() - t0
+            break
+        key, k_act = jax.random.split(key)
+        t_dec = time.perf_counter()
+        if policy in ("magician", "greedy"):
+            if not queue:
+                agent, p = plan_fn(agent, k_act)
+                n = int(p.n_steps)
+                acts, gs = np.asarray(p.actions), np.asarray(p.gains)
+                queue = [(int(acts[i]), float(gs[i])) for i in range(min(n, b["n_f"]))]
+            action, gain = queue.pop(0) if queue else (NO_ACTION, 0.0)
+        else:
+            agent, a = act_fn(agent, k_act)
+            action, gain = int(a), 0.0
+        jax.block_until_ready(agent)
+        plan_s[t] = time.perf_counter() - t_dec
+        if t == 0:
+            compile_s = plan_s[t]
+        actions[t], gains[t] = action, gain
+        if action != NO_ACTION:
+            nxt, ok = space.step(agent.pose, action)
+            p0, p1 = np.asarray(space.position(agent.pose)), np.asarray(space.position(nxt))
+            if bool(ok) and not segment_hits_mesh(scene, p0, p1, b["margin"]):
+                agent = agent.replace(pose=nxt)
+            else:
+                refused[t] = True
+                queue = []  # the plan assumed this move: replan from where the agent really is
+        step_s[t] = time.perf_counter() - t0
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(coverage=f"{coverage[t]:.3f}")
+    if bar is not None:
+        bar.update(1)
+        bar.close()
+
+    ep = Episode(scene=scene.name, policy=policy, seed=seed, start=k_start, steps=steps, coverage=coverage,
+                 auc=auc_of(coverage), final_coverage=float(coverage[-1]), c2w=c2w_hist, actions=actions,
+                 gains=gains, refused=refused, refusals=int(refused.sum()), step_s=step_s, plan_s=plan_s,
+                 wall_s=time.perf_counter() - t_wall, compile_s=compile_s, config=cfg.to_dict(),
+                 points=np.concatenate(points))
+    if keep_frames:
+        ep.frames = frames
+    return ep

@@ -1,0 +1,82 @@
+"""Exploration policies. All share the action space, the imagined map, the sensor, the step budget and the
+metrics of `explore`, so they compare fairly; only the choice of the next move differs.
+
+- ``magician``: beam search over whole trajectories (N_b beams, N_d look-ahead), execute N_f moves, replan.
+- ``greedy``: the same gain with N_b = N_d = N_f = 1: MACARONS / SCONE-style next-best-view.
+- ``random``: a uniformly random valid move each step (valid = the planner's own validity test).
+- ``frontier``: classic frontier-based exploration (Yamauchi 1997) on the carving map: frontier proxies are
+  observed-free proxies with a never-observed neighbour; head for the nearest one, and turn to face it once
+  moving brings it no closer.
+
+`random_action` and `frontier_action` are pure JAX and run inside the episode's jitted step; the beam-search
+policies go through `planner.make_plan_step`.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .actions import legal_moves
+
+POLICIES = ("magician", "greedy", "random", "frontier")
+NO_ACTION = -1
+FRONTIER_NEIGHBOURS = 8      # proxies that count as neighbours of a proxy when looking for frontiers
+FRONTIER_FACING_WEIGHT = 0.5  # metres of approach worth one unit of cosine towards the target, per cell
+
+
+def check_policy(policy: str) -> str:
+    if policy not in POLICIES:
+        raise ValueError(f"unknown policy {policy!r}; choose one of {', '.join(POLICIES)}")
+    return policy
+
+
+def random_action(space, pose, g, safety_radius, key) -> jax.Array:
+    """A uniformly drawn valid action (int32), or ``NO_ACTION`` when no move is valid."""
+    _, ok = legal_moves(space, pose, g, safety_radius)
+    score = jnp.where(ok, jax.random.uniform(key, ok.shape), -1.0)
+    return jnp.where(jnp.any(ok), jnp.argmax(score), NO_ACTION).astype(jnp.int32)
+
+
+def proxy_neighbours(proxies: np.ndarray, k: int = FRONTIER_NEIGHBOURS) -> np.ndarray:
+    """``[N, k]`` int32 indices of each proxy's k nearest other proxies (host, built once per episode)."""
+    from scipy.spatial import cKDTree
+
+    proxies = np.asarray(proxies, np.float64)
+    k = min(k, len(proxies) - 1)
+    if k < 1:
+        return np.zeros((len(proxies), 1), np.int32)
+    _, idx = cKDTree(proxies).query(proxies, k=k + 1)
+    return idx[:, 1:].astype(np.int32)
+
+
+def frontier_mask(n_free, n_surface, neighbours) -> jax.Array:
+    """``[N]`` bool: observed free (carved, never seen as surface) with at least one unknown neighbour."""
+    free = (n_free > 0) & (n_surface == 0)
+    unknown = (n_free == 0) & (n_surface == 0)
+    return free & jnp.any(unknown[neighbours], axis=-1)
+
+
+def frontier_action(space, pose, g, safety_radius, proxies, n_free, n_surface, neighbours,
+                    fallback_key) -> tuple[jax.Array, jax.Array]:
+    """Next move towards the nearest frontier proxy: (action int32 or ``NO_ACTION``, target ``[3]``).
+
+    Among the valid moves, maximise ``-|p' - target| + w * cell * cos(view', target - p')``: approach first,
+    and once no move gets closer, turn to face the target. With no frontier left, a random valid move.
+    """
+    nxt, ok = legal_moves(space, pose, g, safety_radius)
+    here = space.position(pose)
+    front = frontier_mask(n_free, n_surface, neighbours)
+    dist = jnp.where(front, jnp.linalg.norm(proxies - here, axis=-1), jnp.inf)
+    target = proxies[jnp.argmin(dist)]
+    pos = space.position(nxt)  # [A, 3]
+    fwd = jax.vmap(space.c2w)(nxt)[:, :3, 2]
+    to_t = target - pos
+    d = jnp.linalg.norm(to_t, axis=-1)
+    facing = jnp.sum(fwd * to_t, axis=-1) / jnp.maximum(d, 1e-6)
+    cell = jnp.min(getattr(space, "cell_size", jnp.ones(3)))
+    score = jnp.where(ok, -d + FRONTIER_FACING_WEIGHT * cell * facing, -jnp.inf)
+    act = jnp.where(jnp.any(ok), jnp.argmax(score), NO_ACTION).astype(jnp.int32)
+    rand = random_action(space, pose, g, safety_radius, fallback_key)
+    return jnp.where(jnp.any(front), act, rand), target
