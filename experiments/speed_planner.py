@@ -1,0 +1,201 @@
+"""Planning-step latency: the compiled beam search against the same search as Python loops.
+
+    python experiments/speed_planner.py [--scene castle_60m] [--n-gaussians 20000] [--height 64]
+        [--width 112] [--beams 10] [--horizon 10] [--repeats 5] [--loop-repeats 2] [--mode fast]
+
+Setting (the `cpu` preset of DESIGN.md): drone space over the scene's pose grid, N_b = N_d = 10, one
+planning image of 64 x 112 (60 deg vertical FoV), 20k Imagined Gaussians. No occupancy model is involved:
+half the Gaussians are true-surface samples (jittered by 0.5% of S) with occupancy 0.8, half are uniform
+free-space proxies in the scene box at occupancy 0.5 (transparent, as never-seen proxies are), so the
+renderer sees a realistic mix. d_th = S / 2, tolerance = 0.01 S, safety radius = 0.02 S.
+
+Rows, all measured in this one run on the same machine:
+- compiled: `jax.jit(make_plan_step(config))`: compile time (trace + lower + XLA compile) and latency
+  (best and median of `--repeats` calls after a warm-up);
+- python loops: the authors' structure, one Python loop over steps, beams and actions, one call of the
+  jitted renderer + gain per valid candidate, a host-side sort, one jitted `mark_observed` per kept beam
+  (all its small jitted pieces compiled before timing). Its plan is checked against the compiled one.
+The ratio is python-loop latency / compiled latency. The 1-minute load average is printed with each row,
+because the machine is shared, and so is this process's CPU time.
+
+`bench_planner(args)` is the section function for experiments/speed.py's ``SECTIONS`` hook.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+
+import jax
+import numpy as np
+import trimesh
+
+from magijax import Camera, load_scene
+from magijax.actions import legal_moves, scene_action_space
+from magijax.gain import coverage_gain, mark_observed
+from magijax.gaussians import Gaussians, sample_proxies
+from magijax.planner import PlannerConfig, PlanState, make_plan_step
+from magijax.splat import render
+
+
+def load() -> str:
+    return "%.2f" % os.getloadavg()[0]
+
+
+def benchmark_gaussians(scene, n: int, seed: int = 0) -> Gaussians:
+    """``n`` Gaussians: half jittered true-surface samples (occupancy 0.8), half free proxies (0.5)."""
+    rng = np.random.default_rng(seed)
+    surf, _ = trimesh.sample.sample_surface(scene.mesh, n // 2, seed=seed)
+    surf = surf + rng.normal(0.0, 0.005 * scene.scale, surf.shape)
+    free = sample_proxies(scene.scene_box[0], scene.scene_box[1], n - n // 2, seed=seed)
+    occ = np.r_[np.full(n // 2, 0.8), np.full(n - n // 2, 0.5)]
+    return Gaussians.from_proxies(np.concatenate([surf, free]).astype(np.float32), occ)
+
+
+def python_loop_search(g, cam, start, space, n_beams, horizon, d_th, tolerance, safety_radius, mode, fns=None):
+    """The same beam search with Python loops over steps, beams and actions (the authors' structure).
+
+    Returns (actions, value, number of renders) and the jitted pieces (to reuse them warm)."""
+    if fns is None:
+        view = jax.jit(lambda gn, c: (lambda r: (coverage_gain(r, d_th), r.depth))(render(gn, cam, c, mode=mode)))
+        mark = jax.jit(lambda gn, c, d: mark_observed(gn, cam, c, d, tolerance))
+        moves = jax.jit(lambda s: legal_moves(space, s, g, safety_radius))
+        pose = jax.jit(space.c2w)
+        fns = (view, mark, moves, pose)
+    view, mark, moves, pose = fns
+    A = space.n_actions
+    beams = [(start, g.novelty, np.float32(0.0), [])]  # (pose state, novelty [N], value, actions)
+    renders = 0
+    for _ in range(horizon):
+        cands = []
+        for b, (state, nov, value, path) in enumerate(beams):
+            nxt, valid = moves(state)
+            valid = np.asarray(valid)
+            gn = g.replace(novelty=nov)
+            for a in range(A):
+                if not valid[a]:
+                    continue
+                s = jax.tree_util.tree_map(lambda x: x[a], nxt)
+                c = pose(s)
+                gain, depth = view(gn, c)
+                renders += 1
+                cands.append((value + np.float32(gain), b * A + a, s, c, depth))
+        if not cands:
+            break
+        cands.sort(key=lambda x: (-x[0], x[1]))  # ties to the lower b * A + a, as the compiled search
+        beams = [(s, mark(g.replace(novelty=beams[i // A][1]), c, d), v, beams[i // A][3] + [i % A])
+                 for v, i, s, c, d in cands[:n_beams]]
+    return (beams[0][3], float(beams[0][2]), renders), fns
+
+
+def timed(fn, repeats):
+    """(best wall s, median wall s, best CPU s of this process) over ``repeats`` calls."""
+    wall, cpu = [], []
+    for _ in range(repeats):
+        t, c = time.perf_counter(), time.process_time()
+        fn()
+        wall.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
+    return min(wall), float(np.median(wall)), min(cpu)
+
+
+PLANNER_DEFAULTS = dict(scene="castle_60m", n_gaussians=20000, height=64, width=112, beams=10, horizon=10,
+                        planner_repeats=5, loop_repeats=2, mode=None, start=0)
+
+
+def bench_planner(args) -> list[dict]:
+    """The planner section: prints the table and returns one dict per row.
+
+    ``args`` is any namespace; missing attributes take `PLANNER_DEFAULTS` (so experiments/speed.py can
+    register this as ``SECTIONS["planner"]`` with its own arguments).
+    """
+    a = {k: getattr(args, k, v) for k, v in PLANNER_DEFAULTS.items()}
+    a["mode"] = a["mode"] if isinstance(a["mode"], str) else None
+    from magijax.splat import DEFAULT_MODE
+
+    scene = load_scene(a["scene"])
+    cam = Camera.from_fov(a["height"], a["width"], 60.0)
+    space = scene_action_space(scene, "drone")
+    g = benchmark_gaussians(scene, a["n_gaussians"])
+    start = space.state(scene.start_indices[a["start"]])
+    S = scene.scale
+    d_th, tol, safety = S / 2, 0.01 * S, 0.02 * S
+    mode = a["mode"] or DEFAULT_MODE
+    n_beams, horizon = a["beams"], a["horizon"]
+
+    dev = jax.devices()[0]
+    print(f"planner: device {dev.platform} {dev.device_kind} | {platform.processor() or platform.machine()} | "
+          f"{os.cpu_count()} cores | jax {jax.__version__}")
+    print(f"setting: scene {scene.name} (S = {S:.1f} m, grid {list(space.shape)}), {g.n} Gaussians, "
+          f"{cam.height} x {cam.width}, N_b = {n_beams}, N_d = {horizon}, mode {mode}, "
+          f"A = {space.n_actions}, start {scene.start_indices[a['start']].tolist()}")
+    key = jax.random.key(0)
+    rows, plans = [], {}
+    for name, cache in (("compiled plan_step, view cache (default)", True),
+                        ("compiled plan_step, view_cache=False", False)):
+        config = PlannerConfig(cam=cam, space=space, d_th=d_th, tolerance=tol, safety_radius=safety,
+                               max_beams=n_beams, max_horizon=horizon, mode=mode, view_cache=cache)
+        state = PlanState.create(config, g, start)
+        l0 = load()
+        t = time.perf_counter()
+        compiled = jax.jit(make_plan_step(config)).lower(state, key).compile()
+        compile_s = time.perf_counter() - t
+        _, plan = jax.block_until_ready(compiled(state, key))  # warm-up
+        best, med, cpu = timed(lambda: jax.block_until_ready(compiled(state, key)), a["planner_repeats"])
+        plans[cache] = plan
+        rows.append(dict(search=name, compile_s=compile_s, best_s=best, median_s=med, cpu_s=cpu,
+                         views=int(plan.n_views), load=f"{l0} / {load()}"))
+
+    (_, _, _), fns = python_loop_search(g, cam, start, space, n_beams, 1, d_th, tol, safety, mode)  # compile
+    result = {}
+
+    def loop():
+        result["out"], _ = python_loop_search(g, cam, start, space, n_beams, horizon, d_th, tol, safety, mode, fns)
+
+    l0 = load()
+    best, med, cpu = timed(loop, a["loop_repeats"])
+    loop_actions, loop_value, renders = result["out"]
+    rows.append(dict(search="Python loops over beams x actions (authors' structure)", compile_s=None,
+                     best_s=best, median_s=med, cpu_s=cpu, views=renders, load=f"{l0} / {load()}"))
+
+    print()
+    print("| search | compile (s) | latency best (s) | latency median (s) | CPU best (s) | views rendered | "
+          "load (1 min) |")
+    print("|---|---|---|---|---|---|---|")
+    for r in rows:
+        comp = "-" if r["compile_s"] is None else f"{r['compile_s']:.1f}"
+        print(f"| {r['search']} | {comp} | {r['best_s']:.2f} | {r['median_s']:.2f} | {r['cpu_s']:.2f} | "
+              f"{r['views']} | {r['load']} |")
+    print()
+    for r in rows[:2]:
+        r["ratio_wall"], r["ratio_cpu"] = rows[2]["best_s"] / r["best_s"], rows[2]["cpu_s"] / r["cpu_s"]
+        print(f"ratio python-loop / {r['search']}: {r['ratio_wall']:.2f}x wall, {r['ratio_cpu']:.2f}x CPU")
+    for cache, plan in plans.items():
+        same = list(np.asarray(plan.actions)) == loop_actions
+        print(f"same plan as the loops (view_cache={cache}): {same}  (value {float(plan.value):.3f} vs "
+              f"{loop_value:.3f})")
+    print(f"plan actions: {np.asarray(plans[True].actions).tolist()}")
+    for r in rows:
+        r.update(section="planner", device=f"{dev.platform} {dev.device_kind}")
+    return rows
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--scene", default=PLANNER_DEFAULTS["scene"])
+    ap.add_argument("--n-gaussians", type=int, default=PLANNER_DEFAULTS["n_gaussians"])
+    ap.add_argument("--height", type=int, default=PLANNER_DEFAULTS["height"])
+    ap.add_argument("--width", type=int, default=PLANNER_DEFAULTS["width"])
+    ap.add_argument("--beams", type=int, default=PLANNER_DEFAULTS["beams"])
+    ap.add_argument("--horizon", type=int, default=PLANNER_DEFAULTS["horizon"])
+    ap.add_argument("--repeats", dest="planner_repeats", type=int, default=PLANNER_DEFAULTS["planner_repeats"])
+    ap.add_argument("--loop-repeats", type=int, default=PLANNER_DEFAULTS["loop_repeats"])
+    ap.add_argument("--mode", default=None, help="renderer mode (default: render's default)")
+    ap.add_argument("--start", type=int, default=0, help="index of the scene start pose")
+    bench_planner(ap.parse_args())
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,400 @@
+"""Action spaces of the paper's agents and collision tests on imagined occupancy.
+
+Two spaces (PAPER.md, Table 1), both pure JAX pytrees whose ``step`` / ``c2w`` work under ``jit`` and
+``vmap``:
+
+- `drone_grid`: the Macarons-style drone. Poses are grid indices ``(ix, iy, iz, i_elev, i_azim)``: positions
+  are cell centres of an ``nx x ny x nz`` grid over the camera box, elevation is one of {-60, -30, 0, 30, 60}
+  deg, azimuth one of 10 steps of 36 deg. Ten moves: +-1 cell along x, y, z, +-1 elevation step (no wrap),
+  +-1 azimuth step (wraps).
+- `wheeled`: the MP3D-style wheeled robot. A pose is a continuous floor position and a heading index; three
+  moves: forward 6.5 cm (times ``scale``), turn left / right by 10 deg; the camera is level at a fixed height.
+
+Every space has the same interface (`ActionSpace`)::
+
+    state = space.state(...)            # a pose state (pytree of arrays)
+    nxt, ok = space.step(state, action) # successor and legality (stays in the camera box); no collisions
+    c2w = space.c2w(state)              # [4, 4] camera-to-world
+    p = space.position(state)           # [3] camera centre, metres
+
+`legal_moves(space, state, g, safety_radius)` adds the collision test of the planner: a move is valid when
+it stays in the camera box and does not bring the camera within ``safety_radius`` of an imagined-occupied
+Gaussian (opacity > 0.5) anywhere along its straight segment (`segment_blocked`). The true mesh is never
+consulted here.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from .scene import ELEVATIONS_DEG, N_AZIMUTH
+
+OCCUPIED_OPACITY = 0.5  # an imagined Gaussian with opacity above this counts as an obstacle
+
+# Drone moves, in this order; the planner's action index a means DRONE_ACTIONS[a].
+DRONE_ACTIONS = ("+x", "-x", "+y", "-y", "+z", "-z", "+elev", "-elev", "+azim", "-azim")
+_DRONE_DELTAS = np.array([[1, 0, 0, 0, 0], [-1, 0, 0, 0, 0],
+                          [0, 1, 0, 0, 0], [0, -1, 0, 0, 0],
+                          [0, 0, 1, 0, 0], [0, 0, -1, 0, 0],
+                          [0, 0, 0, 1, 0], [0, 0, 0, -1, 0],
+                          [0, 0, 0, 0, 1], [0, 0, 0, 0, -1]], np.int32)
+
+WHEELED_ACTIONS = ("forward", "left", "right")
+
+MAX_CELLS_PER_AXIS = 16   # same cap as scene.derive_settings
+CELLS_PER_S = 4.0         # drone grid derived from S: cells of about S / 4 (outdoor default of scene.py)
+
+
+def rotation_table(elevations_deg, azimuths_deg) -> np.ndarray:
+    """``[E, Z, 3, 3]`` float32 camera-to-world rotations (columns: camera x, y, z in the world) of every
+    (elevation, azimuth) pair, computed in float64 with the formulas of `camera.c2w_from_angles`.
+
+    Discrete spaces look their rotations up in this table rather than evaluating sin / cos on device: a
+    table lookup gives bit-identical poses whatever the batch shape (XLA's vectorised sin / cos can differ
+    in the last bit between batch sizes), which keeps masked and unmasked searches identical.
+    """
+    e = np.radians(np.asarray(elevations_deg, np.float64))[:, None]
+    a = np.radians(np.asarray(azimuths_deg, np.float64))[None, :]
+    e, a = np.broadcast_arrays(e, a)
+    z = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], -1)
+    x = np.stack([np.sin(a), -np.cos(a), np.zeros_like(a)], -1)
+    y = np.cross(z, x)
+    return np.stack([x, y, z], -1).astype(np.float32)
+
+
+def pose_matrix(rotation, position) -> jax.Array:
+    """``[..., 4, 4]`` camera-to-world from ``rotation [..., 3, 3]`` and ``position [..., 3]``."""
+    top = jnp.concatenate([rotation, position[..., :, None]], axis=-1)
+    bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], jnp.float32), rotation.shape[:-2] + (1, 4))
+    return jnp.concatenate([top, bottom], axis=-2)
+
+
+class ActionSpace:
+    """Interface shared by `DroneGrid` and `Wheeled` (both frozen pytree dataclasses).
+
+    ``n_actions`` is a static int; actions are int32 in ``[0, n_actions)`` (out-of-range indices are
+    clamped, as JAX indexing does). ``step`` never returns an illegal pose: an illegal move leaves the
+    pose unchanged and reports ``ok = False``.
+    """
+
+    n_actions: int
+    action_names: tuple[str, ...]
+
+    def state(self, *args, **kwargs) -> Any:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def step(self, state, action) -> tuple[Any, jax.Array]:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def position(self, state) -> jax.Array:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def c2w(self, state) -> jax.Array:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def contains(self, state) -> jax.Array:  # pragma: no cover - interface
+        """``[...]`` bool: whether a state is a legal pose of this space."""
+        raise NotImplementedError
+
+    def successors(self, state) -> tuple[Any, jax.Array]:
+        """All ``n_actions`` successors of one state: (states with leading ``[A]``, ok ``[A]`` bool)."""
+        return jax.vmap(self.step, in_axes=(None, 0))(state, jnp.arange(self.n_actions, dtype=jnp.int32))
+
+
+# ------------------------------------------------------------------------------------------- drone
+
+
+@struct.dataclass
+class DronePose:
+    """Pose of the drone grid: ``index: [..., 5]`` int32 ``(ix, iy, iz, i_elev, i_azim)``."""
+
+    index: jax.Array
+
+
+@struct.dataclass
+class DroneGrid(ActionSpace):
+    """The Macarons-style 10-move drone space over a grid of cell centres in the camera box.
+
+    Attributes:
+      box_min, box_max: ``[3]`` corners of the camera box, metres.
+      shape: static (nx, ny, nz) cells per axis.
+      elevations_deg: static elevation steps, degrees (ascending).
+      n_azimuth: static number of azimuth steps over 360 deg.
+    """
+
+    box_min: jax.Array
+    box_max: jax.Array
+    shape: tuple[int, int, int] = struct.field(pytree_node=False, default=(1, 1, 1))
+    elevations_deg: tuple[float, ...] = struct.field(pytree_node=False, default=ELEVATIONS_DEG)
+    n_azimuth: int = struct.field(pytree_node=False, default=N_AZIMUTH)
+
+    n_actions = len(DRONE_ACTIONS)
+    action_names = DRONE_ACTIONS
+
+    @property
+    def limits(self) -> tuple[int, int, int, int, int]:
+        """Exclusive upper bound of each pose index."""
+        return (*self.shape, len(self.elevations_deg), self.n_azimuth)
+
+    @property
+    def cell_size(self) -> jax.Array:
+        """``[3]`` cell size in metres."""
+        return (self.box_max - self.box_min) / jnp.asarray(self.shape, jnp.float32)
+
+    def state(self, index: Sequence[int]) -> DronePose:
+        """Pose from grid indices ``(ix, iy, iz, i_elev, i_azim)``; a concrete index outside the grid raises
+        ValueError (the azimuth index must lie in ``[0, n_azimuth)`` too)."""
+        if not isinstance(index, jax.core.Tracer):
+            idx = np.asarray(index)
+            if idx.shape[-1:] != (5,) or not np.issubdtype(idx.dtype, np.integer):
+                raise ValueError(f"drone pose index must be 5 integers (ix, iy, iz, i_elev, i_azim), got {index!r}")
+            lim = np.asarray(self.limits)
+            if np.any(idx < 0) or np.any(idx >= lim):
+                raise ValueError(f"drone pose index {idx.tolist()} is outside the grid: each entry must lie in "
+                                 f"[0, {lim.tolist()}) (grid shape {list(self.shape)}, "
+                                 f"{len(self.elevations_deg)} elevations, {self.n_azimuth} azimuths)")
+        return DronePose(index=jnp.asarray(index, jnp.int32))
+
+    def step(self, state: DronePose, action) -> tuple[DronePose, jax.Array]:
+        """Successor of one pose ``[5]`` under ``action`` (scalar int) and whether the move is legal
+        (inside the grid; elevation does not wrap, azimuth does)."""
+        raw = state.index + jnp.asarray(_DRONE_DELTAS)[action]
+        lim = jnp.asarray(self.limits, jnp.int32)
+        ok = jnp.all((raw[:4] >= 0) & (raw[:4] < lim[:4]))
+        wrapped = raw.at[4].set(jnp.mod(raw[4], self.n_azimuth))
+        return DronePose(index=jnp.where(ok, wrapped, state.index)), ok
+
+    def contains(self, state: DronePose) -> jax.Array:
+        """``[...]`` bool: every index inside the grid."""
+        lim = jnp.asarray(self.limits, jnp.int32)
+        return jnp.all((state.index >= 0) & (state.index < lim), axis=-1)
+
+    def position(self, state: DronePose) -> jax.Array:
+        """``[..., 3]`` cell-centre position, metres."""
+        # per-axis lookup of the cell centres, so a position never depends on how XLA fuses the arithmetic
+        centres = [self.box_min[k] + (jnp.arange(n, dtype=jnp.float32) + 0.5) * self.cell_size[k]
+                   for k, n in enumerate(self.shape)]
+        return jnp.stack([centres[k][state.index[..., k]] for k in range(3)], axis=-1)
+
+    def angles(self, state: DronePose) -> tuple[jax.Array, jax.Array]:
+        """(elevation_deg, azimuth_deg) ``[...]``."""
+        elev = jnp.asarray(self.elevations_deg, jnp.float32)[state.index[..., 3]]
+        azim = state.index[..., 4].astype(jnp.float32) * (360.0 / self.n_azimuth)
+        return elev, azim
+
+    def c2w(self, state: DronePose) -> jax.Array:
+        """``[..., 4, 4]`` camera-to-world: `c2w_from_angles` at the cell centre, to float32 rounding (the
+        rotation comes from `rotation_table`)."""
+        table = jnp.asarray(rotation_table(self.elevations_deg, np.arange(self.n_azimuth) * (360.0 / self.n_azimuth)))
+        return pose_matrix(table[state.index[..., 3], state.index[..., 4]], self.position(state))
+
+
+def _box(box_min, box_max) -> tuple[np.ndarray, np.ndarray]:
+    lo, hi = np.asarray(box_min, np.float64), np.asarray(box_max, np.float64)
+    if lo.shape != (3,) or hi.shape != (3,) or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        raise ValueError(f"camera box corners must be 3 finite numbers each, got {box_min!r}, {box_max!r}")
+    if np.any(hi <= lo):
+        raise ValueError(f"camera box needs box_min < box_max on every axis, got {lo.tolist()}, {hi.tolist()}")
+    return lo, hi
+
+
+def drone_grid(box_min, box_max, shape: Sequence[int] | None = None, scale: float | None = None) -> DroneGrid:
+    """The Macarons-style drone space over the camera box ``[box_min, box_max]`` (``[3]`` each, metres).
+
+    ``shape`` = (nx, ny, nz) cells per axis, as in a scene's settings (`Scene.grid_shape`). Without it the
+    grid is derived from the scene scale S (``scale``; default: the mean extent of the camera box): cells of
+    about S / 4, at most 16 per axis, as `scene.derive_settings` does for outdoor scenes.
+    """
+    lo, hi = _box(box_min, box_max)
+    if shape is None:
+        s = float(np.mean(hi - lo)) if scale is None else float(scale)
+        if not s > 0:
+            raise ValueError(f"scale S must be positive, got {scale}")
+        shape = [int(np.clip(round(e / (s / CELLS_PER_S)), 1, MAX_CELLS_PER_AXIS)) for e in hi - lo]
+    shape = tuple(int(n) for n in shape)
+    if len(shape) != 3 or any(n < 1 for n in shape):
+        raise ValueError(f"drone grid shape must be 3 positive integers, got {shape}")
+    return DroneGrid(box_min=jnp.asarray(lo, jnp.float32), box_max=jnp.asarray(hi, jnp.float32), shape=shape)
+
+
+# ----------------------------------------------------------------------------------------- wheeled
+
+
+@struct.dataclass
+class WheeledPose:
+    """Pose of the wheeled robot: ``xy: [..., 2]`` float32 metres, ``heading: [...]`` int32 turn steps
+    (azimuth = heading x turn_deg)."""
+
+    xy: jax.Array
+    heading: jax.Array
+
+
+@struct.dataclass
+class Wheeled(ActionSpace):
+    """MP3D-style wheeled robot: forward, turn left, turn right; level camera at height ``camera_z``.
+
+    Attributes:
+      box_min, box_max: ``[3]`` camera box, metres (only x, y bound the motion; ``camera_z`` lies inside).
+      camera_z: camera height (world z), metres.
+      forward: forward step, metres.
+      n_headings: static number of headings (360 / turn_deg).
+    """
+
+    box_min: jax.Array
+    box_max: jax.Array
+    camera_z: jax.Array
+    forward: jax.Array
+    n_headings: int = struct.field(pytree_node=False, default=36)
+
+    n_actions = len(WHEELED_ACTIONS)
+    action_names = WHEELED_ACTIONS
+
+    @property
+    def turn_deg(self) -> float:
+        return 360.0 / self.n_headings
+
+    def _unit(self) -> jax.Array:
+        # headings tabulated in float64, so heading 0 is exactly +X and a turn never accumulates error
+        a = np.radians(np.arange(self.n_headings) * self.turn_deg)
+        return jnp.asarray(np.stack([np.cos(a), np.sin(a)], -1), jnp.float32)
+
+    def state(self, position: Sequence[float], azimuth_deg: float = 0.0) -> WheeledPose:
+        """Pose at floor position ``(x, y)`` (a third entry is ignored: the height is fixed) with the
+        heading nearest to ``azimuth_deg``. A concrete position outside the camera box raises ValueError."""
+        p = position
+        if not isinstance(position, jax.core.Tracer):
+            p = np.asarray(position, np.float64)
+            if p.shape not in ((2,), (3,)) or not np.all(np.isfinite(p)):
+                raise ValueError(f"wheeled pose position must be (x, y) or (x, y, z), got {position!r}")
+            lo, hi = np.asarray(self.box_min), np.asarray(self.box_max)
+            if np.any(p[:2] < lo[:2]) or np.any(p[:2] > hi[:2]):
+                raise ValueError(f"wheeled start position {p[:2].tolist()} is outside the camera box "
+                                 f"x/y range {lo[:2].tolist()} .. {hi[:2].tolist()}")
+        heading = jnp.mod(jnp.round(jnp.asarray(azimuth_deg, jnp.float32) / self.turn_deg), self.n_headings)
+        return WheeledPose(xy=jnp.asarray(p, jnp.float32)[..., :2], heading=heading.astype(jnp.int32))
+
+    def step(self, state: WheeledPose, action) -> tuple[WheeledPose, jax.Array]:
+        """Successor of one pose under ``action`` (0 forward, 1 left = +turn, 2 right = -turn) and whether it
+        is legal (the new floor position stays inside the camera box; turns always are)."""
+        action = jnp.asarray(action, jnp.int32)
+        moved = state.xy + self.forward * self._unit()[state.heading]
+        inside = jnp.all((moved >= self.box_min[:2]) & (moved <= self.box_max[:2]))
+        is_fwd = action == 0
+        turn = jnp.where(action == 1, 1, jnp.where(action == 2, -1, 0))
+        heading = jnp.mod(state.heading + turn, self.n_headings).astype(jnp.int32)
+        ok = jnp.where(is_fwd, inside, True)
+        xy = jnp.where(is_fwd & inside, moved, state.xy)
+        return WheeledPose(xy=xy, heading=heading), ok
+
+    def contains(self, state: WheeledPose) -> jax.Array:
+        """``[...]`` bool: floor position inside the camera box and a heading index in range."""
+        inside = jnp.all((state.xy >= self.box_min[:2]) & (state.xy <= self.box_max[:2]), axis=-1)
+        return inside & (state.heading >= 0) & (state.heading < self.n_headings)
+
+    def position(self, state: WheeledPose) -> jax.Array:
+        """``[..., 3]`` camera centre, metres."""
+        z = jnp.broadcast_to(self.camera_z, state.xy.shape[:-1])[..., None]
+        return jnp.concatenate([state.xy, z.astype(jnp.float32)], axis=-1)
+
+    def angles(self, state: WheeledPose) -> tuple[jax.Array, jax.Array]:
+        """(elevation_deg = 0, azimuth_deg) ``[...]``."""
+        azim = state.heading.astype(jnp.float32) * self.turn_deg
+        return jnp.zeros_like(azim), azim
+
+    def c2w(self, state: WheeledPose) -> jax.Array:
+        """``[..., 4, 4]`` camera-to-world of a level camera (rotation from `rotation_table`)."""
+        table = jnp.asarray(rotation_table([0.0], np.arange(self.n_headings) * self.turn_deg)[0])
+        return pose_matrix(table[state.heading], self.position(state))
+
+
+def wheeled(box_min, box_max, *, height: float = 1.25, floor_z: float | None = None, forward: float = 0.065,
+            turn_deg: float = 10.0, scale: float = 1.0) -> Wheeled:
+    """The wheeled-robot space (PAPER.md Table 1): forward ``forward * scale`` metres (6.5 cm), turn
+    +-``turn_deg`` (10 deg), camera ``height * scale`` (1.25 m) above ``floor_z`` (default: ``box_min`` z).
+
+    ``scale`` converts the paper's metric settings to a scaled scene (Macarons scenes are x10).
+    ``360 / turn_deg`` must be a whole number, and the camera height must lie inside the camera box.
+    """
+    lo, hi = _box(box_min, box_max)
+    if not (scale > 0 and forward > 0 and height >= 0):
+        raise ValueError(f"need scale > 0, forward > 0, height >= 0; got {scale}, {forward}, {height}")
+    n = 360.0 / float(turn_deg)
+    if not turn_deg > 0 or abs(n - round(n)) > 1e-9:
+        raise ValueError(f"turn_deg must divide 360 into a whole number of headings, got {turn_deg}")
+    z = (lo[2] if floor_z is None else float(floor_z)) + height * scale
+    if not lo[2] <= z <= hi[2]:
+        raise ValueError(f"wheeled camera height z = {z:.3f} m lies outside the camera box z range "
+                         f"[{lo[2]:.3f}, {hi[2]:.3f}]; pass floor_z / height to fit")
+    return Wheeled(box_min=jnp.asarray(lo, jnp.float32), box_max=jnp.asarray(hi, jnp.float32),
+                   camera_z=jnp.float32(z), forward=jnp.float32(forward * scale), n_headings=int(round(n)))
+
+
+def scene_action_space(scene, kind: str = "drone") -> ActionSpace:
+    """The action space of a `Scene`: its drone pose grid, or a wheeled robot whose camera is 1.25 m above
+    the scene floor (clipped into the camera box)."""
+    lo, hi = scene.camera_box
+    if kind == "drone":
+        return drone_grid(lo, hi, shape=scene.grid_shape)
+    if kind == "wheeled":
+        floor = float(scene.scene_box[0][2])
+        z = float(np.clip(floor + 1.25, lo[2], hi[2]))
+        return wheeled(lo, hi, height=0.0, floor_z=z)
+    raise ValueError(f"unknown action space kind {kind!r}; use 'drone' or 'wheeled'")
+
+
+# --------------------------------------------------------------------------------------- collisions
+
+
+def segment_blocked(points, occupied, p0, p1, radius) -> jax.Array:
+    """Whether the straight move ``p0 -> p1`` (``[3]`` each, metres) comes within ``radius`` (metres) of an
+    occupied point.
+
+    Args:
+      points: ``[N, 3]`` obstacle centres (the imagined Gaussians' means).
+      occupied: ``[N]`` bool, which points are obstacles.
+      p0, p1: ``[3]`` start and end of the move.
+      radius: scalar safety radius; ``radius <= 0`` disables the test (never blocked).
+
+    Returns: scalar bool.
+
+    A point blocks the move when its distance to the segment is below ``radius`` and the move approaches
+    it, i.e. the closest point of the segment is not ``p0`` itself (``t > 0``). The second condition is why
+    a pose already within ``radius`` of imagined occupancy (the pose was reached, or occupancy changed
+    under it) may still turn in place or back away, instead of freezing the agent; a turn (``p0 == p1``)
+    is never blocked. Moving through, into or towards an obstacle within ``radius`` is blocked.
+    """
+    pts = jnp.asarray(points, jnp.float32)
+    d = jnp.asarray(p1, jnp.float32) - jnp.asarray(p0, jnp.float32)
+    rel = pts - jnp.asarray(p0, jnp.float32)
+    len2 = jnp.dot(d, d)
+    t = jnp.where(len2 > 0, jnp.clip(rel @ d / jnp.where(len2 > 0, len2, 1.0), 0.0, 1.0), 0.0)
+    gap = rel - t[:, None] * d
+    dist2 = jnp.sum(gap * gap, axis=-1)
+    r = jnp.asarray(radius, jnp.float32)
+    return (r > 0) & jnp.any(occupied & (t > 0) & (dist2 < r * r))
+
+
+def legal_moves(space: ActionSpace, state, g, safety_radius) -> tuple[Any, jax.Array]:
+    """All successors of one pose and their validity for the planner.
+
+    Args:
+      space: the action space.
+      state: one pose of ``space``.
+      g: `Gaussians` (only ``means: [N, 3]`` and ``opacity: [N]`` are read).
+      safety_radius: metres; 0 disables the collision test.
+
+    Returns: (successor states with leading ``[A]``, valid ``[A]`` bool): inside the camera box and not
+    blocked by an imagined-occupied Gaussian (opacity > 0.5) along the move (`segment_blocked`).
+    """
+    nxt, ok = space.successors(state)
+    p0 = space.position(state)
+    p1 = space.position(nxt)  # [A, 3]
+    occupied = g.opacity > OCCUPIED_OPACITY
+    blocked = jax.vmap(lambda q: segment_blocked(g.means, occupied, p0, q, safety_radius))(p1)
+    return nxt, ok & ~blocked

@@ -1,0 +1,151 @@
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from magijax.actions import (DRONE_ACTIONS, DronePose, drone_grid, legal_moves, scene_action_space,
+                             segment_blocked, wheeled)
+from magijax.camera import c2w_from_angles
+from magijax.scene import ELEVATIONS_DEG
+
+
+class _G:  # only means and opacity are read by the collision test
+    def __init__(self, means, opacity):
+        self.means = jnp.asarray(means, jnp.float32)
+        self.opacity = jnp.asarray(opacity, jnp.float32)
+
+
+SPACE = drone_grid([-8.0, -8.0, 0.0], [8.0, 8.0, 4.0], shape=(4, 4, 2))
+
+
+def test_drone_grid_has_ten_moves_and_cell_centres():
+    assert SPACE.n_actions == 10 == len(DRONE_ACTIONS)
+    s = SPACE.state((0, 3, 1, 2, 0))
+    np.testing.assert_allclose(SPACE.position(s), [-6.0, 6.0, 3.0])
+    elev, azim = SPACE.angles(SPACE.state((1, 1, 0, 4, 7)))
+    assert float(elev) == 60.0 and float(azim) == pytest.approx(252.0)
+    # c2w is c2w_from_angles at the cell centre
+    np.testing.assert_allclose(SPACE.c2w(SPACE.state((1, 1, 0, 4, 7))),
+                               c2w_from_angles([-2.0, -2.0, 1.0], 60.0, 252.0), atol=1e-6)
+
+
+def test_drone_moves_match_the_definition_at_every_pose():
+    # every pose of the grid x every action, against a plain Python statement of the move rules
+    lim = (4, 4, 2, 5, 10)
+    idx = np.array(list(itertools.product(*[range(n) for n in lim])), np.int32)
+    nxt, ok = jax.vmap(SPACE.successors)(DronePose(index=jnp.asarray(idx)))
+    nxt, ok = np.asarray(nxt.index), np.asarray(ok)
+    for p in range(0, len(idx), 7):  # a spread of poses keeps the Python loop short
+        for a in range(10):
+            axis, sign = a // 2, 1 - 2 * (a % 2)
+            want = idx[p].copy()
+            want[axis] += sign
+            if axis == 4:
+                want[4] %= 10
+                legal = True
+            else:
+                legal = 0 <= want[axis] < lim[axis]
+            assert ok[p, a] == legal, (idx[p], a)
+            np.testing.assert_array_equal(nxt[p, a], want if legal else idx[p])
+
+
+def test_drone_state_rejects_indices_outside_the_grid():
+    with pytest.raises(ValueError, match="outside the grid"):
+        SPACE.state((4, 0, 0, 2, 0))
+    with pytest.raises(ValueError, match="outside the grid"):
+        SPACE.state((0, 0, 0, 5, 0))
+    with pytest.raises(ValueError, match="5 integers"):
+        SPACE.state((0, 0, 0))
+    with pytest.raises(ValueError, match="box_min < box_max"):
+        drone_grid([0, 0, 0], [1, 0, 1], shape=(1, 1, 1))
+    with pytest.raises(ValueError, match="positive"):
+        drone_grid([0, 0, 0], [1, 1, 1], shape=(0, 1, 1))
+
+
+def test_drone_grid_derived_from_scale():
+    # S = 40 m: cells of about 10 m; at most 16 per axis
+    sp = drone_grid([0, 0, 0], [40.0, 20.0, 10.0], scale=40.0)
+    assert sp.shape == (4, 2, 1)
+    assert drone_grid([0, 0, 0], [1000.0, 10.0, 10.0], scale=10.0).shape == (16, 4, 4)
+
+
+def test_scene_action_space_uses_the_scene_grid(castle):
+    sp = scene_action_space(castle, "drone")
+    assert sp.shape == castle.grid_shape
+    idx = castle.start_indices[0]
+    np.testing.assert_allclose(sp.c2w(sp.state(idx)), castle.pose_c2w(idx), atol=1e-4)
+    w = scene_action_space(castle, "wheeled")
+    assert castle.camera_box[0][2] <= float(w.camera_z) <= castle.camera_box[1][2]
+
+
+def test_wheeled_moves():
+    w = wheeled([0.0, 0.0, 0.0], [1.0, 1.0, 2.0])
+    assert w.n_actions == 3 and w.n_headings == 36
+    assert float(w.camera_z) == pytest.approx(1.25) and float(w.forward) == pytest.approx(0.065)
+    s = w.state((0.5, 0.5), azimuth_deg=90.0)
+    nxt, ok = w.successors(s)
+    np.testing.assert_allclose(nxt.xy, [[0.5, 0.565], [0.5, 0.5], [0.5, 0.5]], atol=1e-7)
+    np.testing.assert_array_equal(nxt.heading, [9, 10, 8])
+    assert bool(ok.all())
+    # turning wraps, the camera stays level at its height
+    n2, _ = w.step(w.state((0.5, 0.5), 0.0), 2)
+    assert int(n2.heading) == 35
+    c = w.c2w(n2)
+    np.testing.assert_allclose(c, c2w_from_angles([0.5, 0.5, 1.25], 0.0, 350.0), atol=1e-6)
+    # forward out of the box is illegal and leaves the pose
+    edge = w.state((0.99, 0.5), 0.0)
+    n3, ok3 = w.step(edge, 0)
+    assert not bool(ok3)
+    np.testing.assert_allclose(n3.xy, edge.xy)
+    # scaled settings (x10 scenes)
+    w10 = wheeled([0, 0, 0], [100.0, 100.0, 20.0], scale=10.0)
+    assert float(w10.forward) == pytest.approx(0.65) and float(w10.camera_z) == pytest.approx(12.5)
+
+
+def test_wheeled_rejects_bad_settings():
+    with pytest.raises(ValueError, match="outside the camera box z"):
+        wheeled([0, 0, 0], [1, 1, 1.0])
+    with pytest.raises(ValueError, match="divide 360"):
+        wheeled([0, 0, 0], [1, 1, 2], turn_deg=7.0)
+    w = wheeled([0, 0, 0], [1, 1, 2])
+    with pytest.raises(ValueError, match="outside the camera box"):
+        w.state((1.5, 0.5))
+
+
+def test_segment_blocked_distances():
+    pts = np.array([[5.0, 0.4, 0.0],    # 0.4 from the middle of the segment
+                    [5.0, 0.6, 0.0],    # 0.6: clear of a 0.5 radius
+                    [10.3, 0.0, 0.0],   # 0.3 beyond the end
+                    [-0.3, 0.0, 0.0]])  # 0.3 behind the start: the move leaves it
+    p0, p1 = jnp.zeros(3), jnp.array([10.0, 0.0, 0.0])
+    blocked = [bool(segment_blocked(pts[i:i + 1], jnp.ones(1, bool), p0, p1, 0.5)) for i in range(4)]
+    assert blocked == [True, False, True, False]
+    # an unoccupied point never blocks; radius 0 disables the test
+    assert not bool(segment_blocked(pts[:1], jnp.zeros(1, bool), p0, p1, 0.5))
+    assert not bool(segment_blocked(pts, jnp.ones(4, bool), p0, p1, 0.0))
+    # a pose already near an obstacle may turn in place and back away, but not approach it
+    near = np.array([[0.2, 0.0, 0.0]])
+    assert not bool(segment_blocked(near, jnp.ones(1, bool), p0, p0, 0.5))
+    assert not bool(segment_blocked(near, jnp.ones(1, bool), p0, -p1, 0.5))
+    assert bool(segment_blocked(near, jnp.ones(1, bool), p0, p1, 0.5))
+
+
+def test_wall_blocks_moves_through_it():
+    # an opaque wall in the plane x = 0 between the cells at x = -2 and x = +2
+    yz = np.stack(np.meshgrid(np.arange(-8, 8.01, 0.5), np.arange(0, 4.01, 0.5), indexing="ij"), -1).reshape(-1, 2)
+    wall = np.concatenate([np.zeros((len(yz), 1)), yz], 1)
+    g = _G(wall, np.full(len(wall), 0.9))
+    s = SPACE.state((1, 1, 0, 2, 0))  # x = -2
+    _, valid = legal_moves(SPACE, s, g, 0.5)
+    want = np.ones(10, bool)
+    want[0] = False  # +x crosses the wall
+    want[5] = False  # -z leaves the grid (iz = 0)
+    np.testing.assert_array_equal(valid, want)
+    # transparent (opacity <= 0.5) Gaussians are not obstacles; radius 0 disables the test
+    np.testing.assert_array_equal(legal_moves(SPACE, s, _G(wall, np.full(len(wall), 0.5)), 0.5)[1], want | (np.arange(10) == 0))
+    np.testing.assert_array_equal(legal_moves(SPACE, s, g, 0.0)[1], want | (np.arange(10) == 0))
+    # at the box edge the outward move is illegal even without obstacles
+    _, v_edge = legal_moves(SPACE, SPACE.state((0, 0, 0, 0, 0)), _G(wall, np.zeros(len(wall))), 0.5)
+    np.testing.assert_array_equal(v_edge, [True, False, True, False, True, False, True, False, True, True])
