@@ -5,7 +5,8 @@ Each step t = 0 .. steps:
    coverage metric, once at the planning resolution for the map;
 2. back-project and update coverage (`metrics.CoverageTracker`) and the reconstruction;
 3. update the on-device map (`occupancy.mapping.update_map`: surface buffer, camera history, carving of the
-   proxies) and mark the Gaussians the real view observes (`gain.mark_observed` with the real depth);
+   proxies) and mark the Gaussians observed from the visited pose (`gain.mark_observed`, against the depth
+   rendered from the Gaussians the planner saw, as the authors do, and against the real depth);
 4. (t < steps) choose the next move with the policy: the beam-search policies call the jitted `plan_step`
    every N_f steps (occupancy refresh -> Gaussian opacities -> beam search) and execute its first N_f moves;
 5. execute it. The simulator refuses a move whose segment meets the true mesh (`sensor.segment_hits_mesh`,
@@ -36,10 +37,12 @@ from .camera import Camera
 from .gain import mark_observed
 from .gaussians import Gaussians, radii_from_knn, sample_proxies
 from .metrics import CoverageTracker, auc as auc_of
-from .occupancy.mapping import MapState, carving_probability, init_map, update_map
+from .occupancy.backends import load_backend
+from .occupancy.mapping import MapState, init_map, update_map
 from .planner import PlannerConfig, PlanState, make_plan_step
 from .policies import NO_ACTION, check_policy, frontier_action, proxy_neighbours, random_action
 from .scene import Scene, load_scene
+from .splat import render
 from .sensor import DEFAULT_MAX_RANGE_FRACTION, backproject, capture_depth, segment_hits_mesh
 
 OCCUPANCY_BACKENDS = ("learned", "carving", "oracle")
@@ -144,6 +147,8 @@ class Agent:
     map: MapState
     gaussians: Gaussians
     pose: Any
+    target: jax.Array     # frontier policy: index of the proxy it heads for (-1 = none)
+    abandoned: jax.Array  # frontier policy: [N] targets given up
 
 
 def _build(scene: Scene, cfg: ExploreConfig, policy: str, seed: int):
@@ -164,15 +169,22 @@ def _build(scene: Scene, cfg: ExploreConfig, policy: str, seed: int):
     neighbours = jnp.asarray(proxy_neighbours(proxies))
     proxies_j = jnp.asarray(proxies)
 
+    backend, params = load_backend(cfg.occupancy, scene=scene, proxies=proxies)
+
     def refresh(agent: Agent) -> Agent:
-        occ = carving_probability(agent.map.n_free, agent.map.n_surface)
+        occ = backend.query(params, agent.map, proxies_j)
         return agent.replace(gaussians=agent.gaussians.with_occupancy(occ))
 
     @jax.jit
     def observe(agent: Agent, c2w, depth) -> Agent:
         m = update_map(agent.map, cam_plan, c2w, depth, proxies_j, tolerance, max_range)
         g = agent.gaussians
-        nov = mark_observed(g, cam_plan, c2w, depth, tolerance)
+        # The authors mark Gaussians against the depth rendered from the visited pose, with the opacities the
+        # planner used to choose it, so an imagined gain is consumed once it is collected; the real depth
+        # also marks what the sensor saw in front of or on the true surface.
+        rendered = render(g, cam_plan, c2w, mode=cfg.mode) if cfg.mode else render(g, cam_plan, c2w)
+        nov = mark_observed(g, cam_plan, c2w, rendered.depth, tolerance)
+        nov = mark_observed(g.replace(novelty=nov), cam_plan, c2w, depth, tolerance)
         return agent.replace(map=m, gaussians=g.replace(novelty=nov))
 
     plan_step = make_plan_step(plan_cfg)
@@ -190,14 +202,16 @@ def _build(scene: Scene, cfg: ExploreConfig, policy: str, seed: int):
         if policy == "random":
             a = random_action(space, agent.pose, g, safety, key)
         else:
-            a, _ = frontier_action(space, agent.pose, g, safety, proxies_j, agent.map.n_free,
-                                   agent.map.n_surface, neighbours, key)
+            a, target, abandoned = frontier_action(space, agent.pose, g, safety, proxies_j, agent.map.n_free,
+                                                   agent.map.n_surface, neighbours, agent.target,
+                                                   agent.abandoned, key)
+            agent = agent.replace(target=target, abandoned=abandoned)
         return agent, a
 
     agent = Agent(map=init_map(cfg.surface_capacity, 1024, cfg.n_proxies, scene.scene_box,
                                points_per_view=cfg.points_per_view, seed=seed),
                   gaussians=Gaussians.from_proxies(proxies, np.full(len(proxies), 0.5, np.float32), radii=radii),
-                  pose=None)
+                  pose=None, target=jnp.int32(-1), abandoned=jnp.zeros(cfg.n_proxies, bool))
     return dict(cam_plan=cam_plan, cam_sensor=cam_sensor, space=space, agent=agent, observe=observe,
                 plan=plan, act=act, n_f=nf, margin=0.5 * scene.ground_clearance)
 
@@ -238,8 +252,6 @@ def explore(scene: Scene | str, policy: str = "magician", steps: int = 100, seed
     cfg = dataclasses.replace(config, **overrides)
     if cfg.occupancy not in OCCUPANCY_BACKENDS:
         raise ValueError(f"unknown occupancy backend {cfg.occupancy!r}; choose one of {OCCUPANCY_BACKENDS}")
-    if cfg.occupancy != "carving":
-        raise NotImplementedError(f"occupancy backend {cfg.occupancy!r} is not wired into explore yet")
     steps, seed = int(steps), int(seed)
     k_start = seed % len(scene.start_indices) if start is None else int(start)
     if not 0 <= k_start < len(scene.start_indices):

@@ -58,25 +58,40 @@ def frontier_mask(n_free, n_surface, neighbours) -> jax.Array:
     return free & jnp.any(unknown[neighbours], axis=-1)
 
 
-def frontier_action(space, pose, g, safety_radius, proxies, n_free, n_surface, neighbours,
-                    fallback_key) -> tuple[jax.Array, jax.Array]:
-    """Next move towards the nearest frontier proxy: (action int32 or ``NO_ACTION``, target ``[3]``).
+def frontier_action(space, pose, g, safety_radius, proxies, n_free, n_surface, neighbours, target, abandoned,
+                    fallback_key) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Next move towards a frontier proxy: (action int32 or ``NO_ACTION``, target index, abandoned ``[N]``).
 
-    Among the valid moves, maximise ``-|p' - target| + w * cell * cos(view', target - p')``: approach first,
-    and once no move gets closer, turn to face the target. With no frontier left, a random valid move.
+    Each move maximises ``score(p') = -|p' - target| + w * cell * cos(view', target - p')`` over the valid
+    moves: approach first, then turn to face the target. The agent keeps its target (``target``, -1 = none)
+    while it is a frontier and some move still scores better than the current pose; a target it can no longer
+    improve on is abandoned (``abandoned``, never chosen again) and the nearest other frontier proxy at least
+    one cell away becomes the target. With no frontier left, a random valid move.
     """
     nxt, ok = legal_moves(space, pose, g, safety_radius)
     here = space.position(pose)
-    front = frontier_mask(n_free, n_surface, neighbours)
-    dist = jnp.where(front, jnp.linalg.norm(proxies - here, axis=-1), jnp.inf)
-    target = proxies[jnp.argmin(dist)]
-    pos = space.position(nxt)  # [A, 3]
-    fwd = jax.vmap(space.c2w)(nxt)[:, :3, 2]
-    to_t = target - pos
-    d = jnp.linalg.norm(to_t, axis=-1)
-    facing = jnp.sum(fwd * to_t, axis=-1) / jnp.maximum(d, 1e-6)
     cell = jnp.min(getattr(space, "cell_size", jnp.ones(3)))
-    score = jnp.where(ok, -d + FRONTIER_FACING_WEIGHT * cell * facing, -jnp.inf)
-    act = jnp.where(jnp.any(ok), jnp.argmax(score), NO_ACTION).astype(jnp.int32)
+    pos = jnp.concatenate([here[None], space.position(nxt)])  # [1 + A, 3]: stay, then the moves
+    fwd = jnp.concatenate([space.c2w(pose)[None, :3, 2], jax.vmap(space.c2w)(nxt)[:, :3, 2]])
+    front = frontier_mask(n_free, n_surface, neighbours) & ~abandoned
+    dist = jnp.linalg.norm(proxies - here, axis=-1)
+
+    def scores(t):
+        to_t = proxies[jnp.maximum(t, 0)] - pos
+        d = jnp.linalg.norm(to_t, axis=-1)
+        return -d + FRONTIER_FACING_WEIGHT * cell * jnp.sum(fwd * to_t, axis=-1) / jnp.maximum(d, 1e-6)
+
+    def nearest(mask):
+        far = mask & (dist >= cell)
+        mask = jnp.where(jnp.any(far), far, mask)
+        return jnp.where(jnp.any(mask), jnp.argmin(jnp.where(mask, dist, jnp.inf)), -1).astype(jnp.int32)
+
+    t_old = jnp.where((target >= 0) & front[jnp.maximum(target, 0)], target, -1)
+    s_old = scores(t_old)
+    stuck = (t_old >= 0) & ~jnp.any(ok & (s_old[1:] > s_old[0] + 1e-6))
+    abandoned = abandoned.at[jnp.maximum(t_old, 0)].set(abandoned[jnp.maximum(t_old, 0)] | stuck)
+    t_new = jnp.where((t_old >= 0) & ~stuck, t_old, nearest(front & ~abandoned))
+    s = jnp.where(ok, scores(t_new)[1:], -jnp.inf)
+    act = jnp.where(jnp.any(ok), jnp.argmax(s), NO_ACTION).astype(jnp.int32)
     rand = random_action(space, pose, g, safety_radius, fallback_key)
-    return jnp.where(jnp.any(front), act, rand), target
+    return jnp.where(t_new >= 0, act, rand), t_new, abandoned
