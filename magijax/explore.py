@@ -30,6 +30,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 from flax import struct
 
 from .actions import scene_action_space
@@ -39,7 +40,8 @@ from .gaussians import Gaussians, radii_from_knn, sample_proxies
 from .metrics import CoverageTracker, auc as auc_of
 from .occupancy.backends import load_backend
 from .occupancy.mapping import MapState, init_map, update_map
-from .planner import PlannerConfig, PlanState, make_plan_step
+from .occupancy.train import make_online_train_step
+from .planner import PlannerConfig, PlanState, make_plan_step, refresh_occupancy
 from .policies import NO_ACTION, check_policy, frontier_action, proxy_neighbours, random_action
 from .scene import Scene, load_scene
 from .splat import render
@@ -64,6 +66,8 @@ class ExploreConfig:
       surface_capacity, points_per_view: the map's surface buffer.
       n_samples: true-surface samples of the coverage metric.
       mode: renderer mode (None = `render`'s default).
+      online_lr: AdamW learning rate of the one online step per planning step on carving labels (learned
+        occupancy only; 0 disables online training).  online_samples: labelled proxies per online step.
     """
 
     plan_height: int = 64
@@ -75,13 +79,15 @@ class ExploreConfig:
     n_beams: int = 10
     horizon: int = 10
     replan_every: int = 1
-    occupancy: str = "carving"
+    occupancy: str = "learned"
     tolerance_radii: float = 2.0
     safety_radii: float = 2.0
     surface_capacity: int = 16_384
     points_per_view: int = 512
     n_samples: int = 100_000
     mode: str | None = None
+    online_lr: float = 1e-4
+    online_samples: int = 512
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -149,6 +155,8 @@ class Agent:
     pose: Any
     target: jax.Array     # frontier policy: index of the proxy it heads for (-1 = none)
     abandoned: jax.Array  # frontier policy: [N] targets given up
+    params: Any = None     # occupancy parameters (learned: the network, trained online; oracle: its labels)
+    opt_state: Any = None  # online optimizer state
 
 
 def _build(scene: Scene, cfg: ExploreConfig, policy: str, seed: int):
@@ -170,10 +178,19 @@ def _build(scene: Scene, cfg: ExploreConfig, policy: str, seed: int):
     proxies_j = jnp.asarray(proxies)
 
     backend, params = load_backend(cfg.occupancy, scene=scene, proxies=proxies)
+    online, opt_state = None, None
+    if cfg.occupancy == "learned" and cfg.online_lr > 0:
+        optimizer = optax.adamw(cfg.online_lr)
+        online = make_online_train_step(backend.graphdef, backend.cfg, optimizer, n_samples=cfg.online_samples)
+        opt_state = optimizer.init(params)
+    plan_cfg = dataclasses.replace(plan_cfg, occupancy=backend, online_train=online)
 
-    def refresh(agent: Agent) -> Agent:
-        occ = backend.query(params, agent.map, proxies_j)
-        return agent.replace(gaussians=agent.gaussians.with_occupancy(occ))
+    def plan_state(agent: Agent, first_ok) -> PlanState:
+        return PlanState.create(plan_cfg, agent.gaussians, agent.pose, first_ok=first_ok, map=agent.map,
+                                params=agent.params, opt_state=agent.opt_state)
+
+    def absorb(agent: Agent, st: PlanState) -> Agent:
+        return agent.replace(gaussians=st.gaussians, params=st.params, opt_state=st.opt_state)
 
     @jax.jit
     def observe(agent: Agent, c2w, depth) -> Agent:
@@ -190,28 +207,29 @@ def _build(scene: Scene, cfg: ExploreConfig, policy: str, seed: int):
     plan_step = make_plan_step(plan_cfg)
 
     @jax.jit
-    def plan(agent: Agent, key):
-        agent = refresh(agent)
-        _, p = plan_step(PlanState.create(plan_cfg, agent.gaussians, agent.pose), key)
-        return agent, p
+    def plan(agent: Agent, first_ok, key):
+        st, p = plan_step(plan_state(agent, first_ok), key)
+        return absorb(agent, st), p
 
     @jax.jit
-    def act(agent: Agent, key):
-        agent = refresh(agent)
+    def act(agent: Agent, first_ok, key):
+        k_occ, k_act = jax.random.split(key)
+        agent = absorb(agent, refresh_occupancy(plan_cfg, plan_state(agent, first_ok), k_occ))
         g = agent.gaussians
         if policy == "random":
-            a = random_action(space, agent.pose, g, safety, key)
+            a = random_action(space, agent.pose, g, safety, k_act, first_ok)
         else:
             a, target, abandoned = frontier_action(space, agent.pose, g, safety, proxies_j, agent.map.n_free,
                                                    agent.map.n_surface, neighbours, agent.target,
-                                                   agent.abandoned, key)
+                                                   agent.abandoned, k_act, first_ok)
             agent = agent.replace(target=target, abandoned=abandoned)
         return agent, a
 
     agent = Agent(map=init_map(cfg.surface_capacity, 1024, cfg.n_proxies, scene.scene_box,
                                points_per_view=cfg.points_per_view, seed=seed),
                   gaussians=Gaussians.from_proxies(proxies, np.full(len(proxies), 0.5, np.float32), radii=radii),
-                  pose=None, target=jnp.int32(-1), abandoned=jnp.zeros(cfg.n_proxies, bool))
+                  pose=None, target=jnp.int32(-1), abandoned=jnp.zeros(cfg.n_proxies, bool), params=params,
+                  opt_state=opt_state)
     return dict(cam_plan=cam_plan, cam_sensor=cam_sensor, space=space, agent=agent, observe=observe,
                 plan=plan, act=act, n_f=nf, margin=0.5 * scene.ground_clearance)
 
@@ -273,6 +291,7 @@ def explore(scene: Scene | str, policy: str = "magician", steps: int = 100, seed
     plan_s = np.zeros(steps + 1)
     points, frames = [], []
     queue: list[tuple[int, float]] = []  # planned (action, gain) still to execute
+    first_ok = np.ones(space.n_actions, bool)  # moves not refused at the current pose
     compile_s = 0.0
     bar = None
     if progress:
@@ -301,13 +320,13 @@ def explore(scene: Scene | str, policy: str = "magician", steps: int = 100, seed
         t_dec = time.perf_counter()
         if policy in ("magician", "greedy"):
             if not queue:
-                agent, p = plan_fn(agent, k_act)
+                agent, p = plan_fn(agent, jnp.asarray(first_ok), k_act)
                 n = int(p.n_steps)
                 acts, gs = np.asarray(p.actions), np.asarray(p.gains)
                 queue = [(int(acts[i]), float(gs[i])) for i in range(min(n, b["n_f"]))]
             action, gain = queue.pop(0) if queue else (NO_ACTION, 0.0)
         else:
-            agent, a = act_fn(agent, k_act)
+            agent, a = act_fn(agent, jnp.asarray(first_ok), k_act)
             action, gain = int(a), 0.0
         jax.block_until_ready(agent)
         plan_s[t] = time.perf_counter() - t_dec
@@ -319,9 +338,12 @@ def explore(scene: Scene | str, policy: str = "magician", steps: int = 100, seed
             p0, p1 = np.asarray(space.position(agent.pose)), np.asarray(space.position(nxt))
             if bool(ok) and not segment_hits_mesh(scene, p0, p1, b["margin"]):
                 agent = agent.replace(pose=nxt)
+                first_ok[:] = True
             else:
+                # the agent bumped: it stays, remembers the move as impossible from here, and replans
                 refused[t] = True
-                queue = []  # the plan assumed this move: replan from where the agent really is
+                first_ok[action] = False
+                queue = []
         step_s[t] = time.perf_counter() - t0
         if bar is not None:
             bar.update(1)

@@ -167,7 +167,7 @@ def _first_true(mask: jax.Array) -> jax.Array:
 
 def _search(g, cam: Camera, start, space: ActionSpace, n_beams, horizon, d_th, tolerance, safety_radius,
             *, max_beams: int, max_horizon: int, mode: str | None, render_batch: int | None,
-            render_options: tuple = (), view_cache: bool = True) -> Plan:
+            render_options: tuple = (), view_cache: bool = True, first_ok=None) -> Plan:
     n_actions = space.n_actions
     n_out, t_out = max_beams, max_horizon
     # At least two beam slots and two scan steps inside (the extra ones stay dead / masked): a beam axis
@@ -298,6 +298,8 @@ def _search(g, cam: Camera, start, space: ActionSpace, n_beams, horizon, d_th, t
         beams, _ = carry
         nxt, ok = jax.vmap(lambda s: legal_moves(space, s, g, safety_radius))(beams.pose)  # [B, A]
         valid = ok & (beams.value > -jnp.inf)[:, None]
+        if first_ok is not None:  # moves from the start pose known to be impossible (e.g. refused before)
+            valid = valid & ((t > 0) | first_ok[None, :])
         active = (t < horizon) & jnp.any(valid)
         nxt = jax.tree_util.tree_map(lambda x: x.reshape((n_cand,) + x.shape[2:]), nxt)
         # cond (not select) so that masked steps of an unbatched run skip the renders; under vmap it
@@ -461,6 +463,12 @@ class PlannerConfig:
       max_beams, max_horizon: static N_b / N_d maxima; the run-time values live in `PlanState`.
       mode: renderer mode (None = `render`'s default).
       render_batch, render_options, view_cache: see `beam_search`.
+      occupancy: an `occupancy.OccupancyBackend`; when given, `plan_step` first queries it for every
+        Gaussian centre and sets the opacities (`Gaussians.with_occupancy`, the > 0.5 rule) from
+        ``PlanState.map`` and ``PlanState.params``. None: the Gaussians' opacities are used as they are.
+      online_train: an `occupancy.make_online_train_step(...)` function; when given (learned backend only),
+        `plan_step` first takes one optimizer step of the model on the map's carving labels, so training,
+        querying and searching are one compiled program.
     """
 
     cam: Camera
@@ -474,6 +482,8 @@ class PlannerConfig:
     render_batch: int | None = None
     render_options: tuple = ()
     view_cache: bool = True
+    occupancy: Any = None
+    online_train: Any = None
 
 
 @struct.dataclass
@@ -484,16 +494,26 @@ class PlanState:
       gaussians: `Gaussians` (``[N, ...]``; static N).
       pose: current pose, a state of the config's space.
       n_beams, horizon: int32 scalars in ``[1, max_beams]`` / ``[1, max_horizon]``.
-    The occupancy issue extends this with the model parameters, surface points and camera history.
+      first_ok: ``[A]`` bool, moves allowed from the current pose (False for moves the simulator refused
+        there); all True by default.
+      map: `occupancy.MapState` (with ``config.occupancy``), else None.
+      params, opt_state: occupancy parameters and optimizer state (learned backend / online training).
+      loss: float32, the last online training loss (0 without training).
     """
 
     gaussians: Any
     pose: Any
     n_beams: jax.Array
     horizon: jax.Array
+    first_ok: jax.Array = None
+    map: Any = None
+    params: Any = None
+    opt_state: Any = None
+    loss: jax.Array = None
 
     @classmethod
-    def create(cls, config: PlannerConfig, gaussians, pose, n_beams=None, horizon=None) -> "PlanState":
+    def create(cls, config: PlannerConfig, gaussians, pose, n_beams=None, horizon=None, *, first_ok=None,
+               map=None, params=None, opt_state=None) -> "PlanState":
         nb = config.max_beams if n_beams is None else n_beams
         nh = config.max_horizon if horizon is None else horizon
         for v, hi, what in ((nb, config.max_beams, "n_beams"), (nh, config.max_horizon, "horizon")):
@@ -501,17 +521,40 @@ class PlanState:
             if c is not None and not 1 <= c <= hi:
                 raise ValueError(f"{what} must lie in [1, {hi}] (the config's maximum), got {c}")
         _check_gaussians(gaussians)
+        if config.occupancy is not None and map is None:
+            raise ValueError("a config with an occupancy backend needs map= (an occupancy.MapState)")
+        if config.online_train is not None and (params is None or opt_state is None):
+            raise ValueError("online training needs params= and opt_state= (the model and its optimizer state)")
+        n_act = config.space.n_actions
+        ok = jnp.ones((n_act,), bool) if first_ok is None else jnp.asarray(first_ok, bool)
+        if ok.shape != (n_act,):
+            raise ValueError(f"first_ok must have shape [{n_act}], got {ok.shape}")
         return cls(gaussians=gaussians, pose=pose, n_beams=jnp.asarray(nb, jnp.int32),
-                   horizon=jnp.asarray(nh, jnp.int32))
+                   horizon=jnp.asarray(nh, jnp.int32), first_ok=ok, map=map, params=params,
+                   opt_state=opt_state, loss=jnp.float32(0.0))
+
+
+def refresh_occupancy(config: PlannerConfig, state: PlanState, key) -> PlanState:
+    """The occupancy part of `plan_step`: (a) one online training step when configured, (b) occupancy of
+    every Gaussian centre -> opacities. Pure; the policies that do not plan call it too, so every policy
+    sees the same imagined map."""
+    params, opt_state, loss = state.params, state.opt_state, jnp.float32(0.0)
+    if config.online_train is not None:
+        params, opt_state, loss = config.online_train(params, opt_state, state.map, state.gaussians.means, key)
+    g = state.gaussians
+    if config.occupancy is not None:
+        g = g.with_occupancy(config.occupancy.query(params, state.map, g.means))
+    return state.replace(gaussians=g, params=params, opt_state=opt_state, loss=loss)
 
 
 def make_plan_step(config: PlannerConfig):
     """A pure ``plan_step(state: PlanState, key) -> (state, Plan)`` for ``jax.jit``.
 
-    ``key`` is unused by the beam search itself; it is the hook for the random parts the occupancy issue
-    adds in front (point subsampling, online training), so the signature stays stable. The returned state
-    is the input state (extensions return their updated state). Jit it once per episode; vmap it over
-    ``PlanState`` fields, e.g. ``n_beams`` / ``horizon`` for an ablation grid::
+    With ``config.occupancy`` (and ``config.online_train``) the step is, in one executable: one online
+    optax step of the occupancy model on carving labels, the occupancy query of every proxy and the new
+    opacities, then the beam search (`refresh_occupancy`, `beam_search`). The returned state carries the
+    updated Gaussians, parameters and optimizer state. Jit it once per episode; vmap it over ``PlanState``
+    fields, e.g. ``n_beams`` / ``horizon`` for an ablation grid::
 
         axes = PlanState(gaussians=None, pose=None, n_beams=0, horizon=0)
         plans = jax.jit(jax.vmap(plan_step, in_axes=(axes, None)))(grid_state, key)[1]
@@ -521,14 +564,16 @@ def make_plan_step(config: PlannerConfig):
     _check_positive(config.d_th, "d_th")
     _check_positive(config.tolerance, "tolerance", allow_zero=True)
     _check_positive(config.safety_radius, "safety_radius", allow_zero=True)
+    if config.online_train is not None and getattr(config.occupancy, "name", None) != "learned":
+        raise ValueError("online training needs the learned occupancy backend")
 
     def plan_step(state: PlanState, key):
-        del key  # see docstring
+        state = refresh_occupancy(config, state, key)
         plan = _search(state.gaussians, config.cam, state.pose, config.space, state.n_beams, state.horizon,
                        jnp.float32(config.d_th), jnp.float32(config.tolerance), jnp.float32(config.safety_radius),
                        max_beams=config.max_beams, max_horizon=config.max_horizon, mode=config.mode,
                        render_batch=config.render_batch, render_options=_options(config.render_options),
-                       view_cache=config.view_cache)
+                       view_cache=config.view_cache, first_ok=state.first_ok)
         return state, plan
 
     return plan_step
