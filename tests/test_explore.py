@@ -1,0 +1,111 @@
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import trimesh
+
+from conftest import write_mesh
+from magijax.actions import drone_grid
+from magijax.cli import main
+from magijax.explore import explore
+from magijax.gaussians import Gaussians
+from magijax.metrics import CoverageTracker, surface_samples
+from magijax.policies import frontier_action, random_action
+from magijax.report import METRICS_KEYS
+from magijax.scene import load_scene
+from magijax.sensor import segment_hits_mesh
+
+
+@pytest.fixture(scope="module")
+def wall_scene(tmp_path_factory):
+    """A 2 m thick wall across x = 0; the agent starts at x = -2.5 looking away from it (-x)."""
+    tmp = tmp_path_factory.mktemp("wall")
+    wall = trimesh.creation.box(extents=[2.0, 20.0, 10.0])
+    wall.apply_translation([0.0, 0.0, 5.0])
+    ground = trimesh.creation.box(extents=[20.0, 20.0, 0.2])
+    mesh = trimesh.util.concatenate([wall, ground])
+    settings = {"kind": "outdoor", "scene_box": {"min": [-10, -10, -0.1], "max": [10, 10, 10]},
+                "camera_box": {"min": [-10, -10, 1], "max": [10, 10, 9]}, "pose_grid": [4, 4, 2],
+                "start_poses": [[1, 1, 0, 2, 5]], "ground_clearance": 1.0}
+    return load_scene(write_mesh(tmp, mesh, "wall", settings=settings))
+
+
+def test_greedy_forced_into_a_wall_is_refused_and_never_ends_inside(wall_scene):
+    # carving occupancy knows nothing of the unseen wall and every gain is 0, so greedy takes action 0 (+x,
+    # through the wall); the simulator refuses it, the agent stays and then picks another move
+    ep = explore(wall_scene, "greedy", steps=6, seed=0, preset="tiny", occupancy="carving")
+    assert ep.refused[0] and ep.actions[0] == 0 and ep.refusals >= 1
+    np.testing.assert_array_equal(ep.c2w[1], ep.c2w[0])  # stayed
+    assert ep.actions[1] != 0  # the refused move is not tried again from the same pose
+    pos = ep.c2w[:, :3, 3].astype(np.float64)
+    assert not np.any(segment_hits_mesh(wall_scene, pos[:-1], pos[1:]))  # no executed move crosses the mesh
+    assert np.all(np.abs(pos[:, 0]) > 1.0)  # never inside the wall
+    assert np.all(np.diff(ep.coverage) >= 0)
+
+
+def test_episode_is_deterministic_for_a_seed():
+    scene = load_scene("castle_60m")
+    a = explore(scene, "magician", steps=4, seed=3, preset="tiny", occupancy="oracle", n_beams=2, horizon=2)
+    b = explore(scene, "magician", steps=4, seed=3, preset="tiny", occupancy="oracle", n_beams=2, horizon=2)
+    np.testing.assert_array_equal(a.c2w, b.c2w)
+    np.testing.assert_array_equal(a.coverage, b.coverage)
+    np.testing.assert_array_equal(a.gains, b.gains)
+    assert a.start == 3 and np.all(a.gains[a.actions >= 0] > 0)
+
+
+def test_cli_episode_outputs_and_coverage_from_reconstruction(tmp_path):
+    out = tmp_path / "ep"
+    assert main(["explore", "--preset", "tiny", "--steps", "5", "--policy", "random", "--occupancy", "carving",
+                 "--seed", "1", "--quiet", "--out", str(out), "--export", "nerfstudio"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert set(METRICS_KEYS) <= set(m)
+    assert m["steps"] == 5 and len(m["coverage"]) == 6 and len(m["c2w"]) == 6 and m["policy"] == "random"
+    cov = np.asarray(m["coverage"])
+    assert np.all(np.diff(cov) >= 0) and m["final_coverage"] == cov[-1]
+    scene = load_scene("castle_60m")
+    cloud = np.asarray(trimesh.load(out / "reconstruction.ply").vertices)
+    tracker = CoverageTracker(surface_samples(scene, m["config"]["n_samples"], seed=1), 0.0136 * scene.scale)
+    assert tracker.update(cloud) == pytest.approx(m["final_coverage"], abs=0)
+    for name in ("coverage.png", "trajectory.png"):
+        assert (out / name).stat().st_size > 1000
+    tf = json.loads((out / "nerfstudio" / "transforms.json").read_text())
+    assert len(tf["frames"]) == 6 and tf["w"] == m["config"]["sensor_width"]
+    # nerfstudio matrices are OpenGL: camera z points backwards, so -z is our viewing direction
+    gl = np.asarray(tf["frames"][2]["transform_matrix"])
+    np.testing.assert_allclose(-gl[:3, 2], np.asarray(m["c2w"][2])[:3, 2], atol=1e-6)
+    depth = np.load(out / "nerfstudio" / tf["frames"][2]["depth_file_path"])
+    assert depth.shape == (tf["h"], tf["w"]) and depth.max() > 1000  # millimetres
+
+
+def _space_and_gaussians():
+    space = drone_grid([0.0, 0.0, 0.0], [50.0, 10.0, 10.0], shape=(5, 1, 1))
+    means = np.array([[45.0, 5.0, 5.0], [47.0, 5.0, 5.0], [15.0, 5.0, 5.0]], np.float32)
+    g = Gaussians(means=jnp.asarray(means), radii=jnp.ones(3), opacity=jnp.zeros(3), novelty=jnp.ones(3))
+    return space, g, means
+
+
+def test_frontier_heads_for_the_frontier():
+    space, g, means = _space_and_gaussians()
+    pose = space.state((0, 0, 0, 2, 0))  # x = 5 m, level, looking along +x
+    n_free = jnp.array([1, 0, 1])  # proxy 0 carved free, its neighbour 1 unknown: 0 is a frontier
+    n_surface = jnp.zeros(3, jnp.int32)
+    neighbours = jnp.array([[1], [0], [0]])
+    act, target, abandoned = frontier_action(space, pose, g, 0.0, jnp.asarray(means), n_free, n_surface,
+                                             neighbours, jnp.int32(-1), jnp.zeros(3, bool), jax.random.PRNGKey(0))
+    assert int(target) == 0 and int(act) == 0  # "+x", towards x = 45
+    # at the target's cell and facing it, nothing improves: the target is abandoned, no frontier is left
+    pose = space.state((4, 0, 0, 2, 0))
+    act, target, abandoned = frontier_action(space, pose, g, 0.0, jnp.asarray(means), n_free, n_surface,
+                                             neighbours, jnp.int32(0), jnp.zeros(3, bool),
+                                             jax.random.PRNGKey(0))
+    assert bool(abandoned[0]) and int(target) == -1
+
+
+def test_random_action_draws_only_allowed_valid_moves():
+    space, g, _ = _space_and_gaussians()
+    pose = space.state((0, 0, 0, 2, 0))  # at the -x end: "-x" is illegal, y and z have one cell only
+    allowed = jnp.ones(10, bool).at[6].set(False)
+    drawn = {int(random_action(space, pose, g, 0.0, k, allowed)) for k in jax.random.split(jax.random.PRNGKey(0), 200)}
+    assert drawn == {0, 7, 8, 9}  # +x, -elev, +azim, -azim
