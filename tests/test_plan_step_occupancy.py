@@ -1,0 +1,78 @@
+"""plan_step with the occupancy model inside: online training + occupancy query + beam search, one program."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from magijax.actions import drone_grid
+from magijax.camera import Camera, c2w_from_angles
+from magijax.gaussians import Gaussians, radii_from_knn, sample_proxies
+from magijax.occupancy.backends import OccupancyBackend
+from magijax.occupancy.mapping import init_map, update_map
+from magijax.occupancy.model import OccupancyConfig, init_model
+from magijax.occupancy.train import make_online_train_step
+from magijax.planner import PlannerConfig, PlanState, beam_search, make_plan_step
+
+TINY = OccupancyConfig(name="tiny", global_points=32, global_dim=16, global_blocks=1, global_heads=2, global_qk=8,
+                       global_ffn=16, global_out=16, local_k=4, local_scales=2, downsample=2, local_dim=8,
+                       local_blocks=1, local_heads=1, local_qk=8, local_ffn=8, local_out=8,
+                       query_hidden=(8, 16), head_hidden=(16,), chunk=128)
+CAM = Camera.from_fov(12, 16, 60.0)
+BOX = np.array([[-10.0, -10.0, 0.0], [10.0, 10.0, 10.0]])
+
+
+def setup():
+    proxies = sample_proxies(BOX[0], BOX[1], 300, seed=0)
+    g = Gaussians.from_proxies(proxies, np.full(300, 0.5, np.float32), radii=radii_from_knn(proxies))
+    # one synthetic observation: a wall 6 m in front of a camera at the box centre looking along +x
+    c2w = c2w_from_angles(jnp.array([-6.0, 0.0, 5.0]), 0.0, 0.0)
+    m = update_map(init_map(256, 8, 300, BOX, points_per_view=64), CAM, c2w, jnp.full((12, 16), 6.0),
+                   jnp.asarray(proxies), 0.5, max_range=30.0)
+    graphdef, params = init_model(TINY, seed=0)
+    backend = OccupancyBackend("learned", TINY, graphdef)
+    optimizer = optax.adamw(1e-2)
+    online = make_online_train_step(graphdef, TINY, optimizer, n_samples=64)
+    space = drone_grid(BOX[0], BOX[1], shape=(3, 3, 2))
+    cfg = PlannerConfig(cam=CAM, space=space, d_th=5.0, tolerance=0.5, safety_radius=0.0, max_beams=3,
+                        max_horizon=2, occupancy=backend, online_train=online)
+    state = PlanState.create(cfg, g, space.state((0, 1, 0, 2, 0)), map=m, params=params,
+                             opt_state=optimizer.init(params))
+    return cfg, state, backend, online, proxies
+
+
+def test_one_program_trains_queries_and_plans():
+    cfg, state, backend, online, proxies = setup()
+    step = jax.jit(make_plan_step(cfg))
+    key = jax.random.PRNGKey(1)
+    new_state, plan = step(state, key)
+    # (a) one online step, exactly as the standalone training step takes it
+    want_params, _, want_loss = jax.jit(online)(state.params, state.opt_state, state.map, jnp.asarray(proxies), key)
+    assert float(new_state.loss) > 0 and np.isclose(float(new_state.loss), float(want_loss), rtol=1e-5)
+    leaves_new = jax.tree_util.tree_leaves(new_state.params)
+    leaves_old = jax.tree_util.tree_leaves(state.params)
+    assert any(not np.array_equal(a, b) for a, b in zip(leaves_new, leaves_old))
+    for a, b in zip(leaves_new, jax.tree_util.tree_leaves(want_params)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    # (b) opacities = the > 0.5 rule on the trained model's occupancy of the proxies
+    prob = jax.jit(backend.query)(want_params, state.map, jnp.asarray(proxies))
+    want_opacity = np.where(np.asarray(prob) > 0.5, np.asarray(prob), 0.0)
+    np.testing.assert_allclose(new_state.gaussians.opacity, want_opacity, atol=1e-5)
+    # (c) the plan is the beam search over those Gaussians
+    ref = beam_search(new_state.gaussians, CAM, state.pose, cfg.space, 3, 2, d_th=5.0, tolerance=0.5)
+    np.testing.assert_array_equal(plan.actions, ref.actions)
+    np.testing.assert_allclose(plan.value, ref.value, rtol=1e-5)
+    # a second call with new inputs reuses the executable
+    step(new_state, jax.random.PRNGKey(2))
+    assert step._cache_size() == 1
+
+
+def test_without_training_the_query_still_sets_opacities():
+    cfg, state, backend, _, proxies = setup()
+    cfg = dataclasses.replace(cfg, online_train=None)
+    new_state, _ = jax.jit(make_plan_step(cfg))(state, jax.random.PRNGKey(0))
+    prob = np.asarray(jax.jit(backend.query)(state.params, state.map, jnp.asarray(proxies)))
+    np.testing.assert_allclose(new_state.gaussians.opacity, np.where(prob > 0.5, prob, 0.0), atol=1e-6)
+    assert float(new_state.loss) == 0.0
