@@ -1,0 +1,109 @@
+"""Compare the four policies on dev scenes x start poses (AUC and final coverage), resumably.
+
+    python experiments/evaluate.py --out runs/eval [--scenes castle_60m,...] [--starts 0,1,2] [--steps 100]
+                                   [--policies magician,greedy,random,frontier] [--preset cpu] [--nb 10 --nd 10]
+
+Each episode writes OUT/<scene>/<policy>_start<k>.json (its metrics.json) as soon as it ends; a rerun skips
+episodes already written, so an interrupted evaluation loses at most the episode in flight. At the end (and
+with --table-only) it prints a Markdown table of means per policy and per scene, and the wall time per
+100-step episode.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+DEV_SCENES = ("castle_60m", "bullring_arena", "gothic_cathedral", "arras_belfry", "vizdoom_my_way_home",
+              "openarena_oa_dm4")
+POLICIES = ("magician", "greedy", "random", "frontier")
+
+
+def run(args) -> None:
+    from magijax import explore, load_scene
+
+    out = Path(args.out)
+    todo = [(s, p, k) for s in args.scenes for k in args.starts for p in args.policies
+            if not (out / s / f"{p}_start{k}.json").is_file()]
+    print(f"{len(todo)} episodes to run ({args.preset} preset, {args.steps} steps), results in {out}/", flush=True)
+    scenes = {}
+    for i, (s, p, k) in enumerate(todo):
+        scene = scenes.setdefault(s, load_scene(s))
+        t = time.perf_counter()
+        overrides = {k_: v for k_, v in (("n_beams", args.nb), ("horizon", args.nd), ("replan_every", args.nf),
+                                         ("occupancy", args.occupancy)) if v is not None}
+        ep = explore(scene, p, steps=args.steps, seed=k, start=k, preset=args.preset, **overrides)
+        path = out / s / f"{p}_start{k}.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        m = ep.metrics()
+        m["load_avg"] = os.getloadavg()[0]
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(m))
+        tmp.replace(path)  # atomic: a killed run never leaves a half-written result
+        print(f"[{i + 1}/{len(todo)}] {s:22s} {p:9s} start {k}: AUC {ep.auc:.3f} final {ep.final_coverage:.3f} "
+              f"refused {ep.refusals:3d}  {time.perf_counter() - t:6.1f} s", flush=True)
+
+
+def table(args) -> str:
+    out = Path(args.out)
+    rows = {}
+    for s in args.scenes:
+        for p in args.policies:
+            for k in args.starts:
+                f = out / s / f"{p}_start{k}.json"
+                if f.is_file():
+                    m = json.loads(f.read_text())
+                    rows.setdefault(p, []).append((s, m["auc"], m["final_coverage"], m["wall_s"], m["steps"],
+                                                   m["refusals"]))
+    lines = ["| policy | episodes | AUC | final coverage | refused moves / episode | wall s / 100 steps |",
+             "|---|---|---|---|---|---|"]
+    for p in args.policies:
+        r = rows.get(p, [])
+        if not r:
+            continue
+        auc = np.mean([x[1] for x in r])
+        fin = np.mean([x[2] for x in r])
+        ref = np.mean([x[5] for x in r])
+        wall = np.mean([x[3] * 100.0 / x[4] for x in r])
+        lines.append(f"| {p} | {len(r)} | {auc:.3f} | {fin:.3f} | {ref:.1f} | {wall:.0f} |")
+    lines += ["", "| scene | " + " | ".join(f"{p} AUC / final" for p in args.policies) + " |",
+              "|---|" + "---|" * len(args.policies)]
+    for s in args.scenes:
+        cells = []
+        for p in args.policies:
+            r = [x for x in rows.get(p, []) if x[0] == s]
+            cells.append(f"{np.mean([x[1] for x in r]):.3f} / {np.mean([x[2] for x in r]):.3f} (n={len(r)})"
+                         if r else "-")
+        lines.append(f"| {s} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default="runs/eval")
+    ap.add_argument("--scenes", default=",".join(DEV_SCENES))
+    ap.add_argument("--policies", default=",".join(POLICIES))
+    ap.add_argument("--starts", default="0,1,2")
+    ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--nb", type=int, default=None)
+    ap.add_argument("--nd", type=int, default=None)
+    ap.add_argument("--nf", type=int, default=None)
+    ap.add_argument("--occupancy", default=None)
+    ap.add_argument("--table-only", action="store_true")
+    args = ap.parse_args()
+    args.scenes = [s for s in args.scenes.split(",") if s]
+    args.policies = [p for p in args.policies.split(",") if p]
+    args.starts = [int(k) for k in args.starts.split(",") if k]
+    if not args.table_only:
+        run(args)
+    print(table(args))
+
+
+if __name__ == "__main__":
+    main()
