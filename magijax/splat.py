@@ -1,0 +1,574 @@
+"""Tile-less, vectorised splatting of Imagined Gaussians (DESIGN.md, "Rendering semantics").
+
+For Gaussian i with camera-frame centre (x_i, y_i, z_i), ``z_i > near``: screen centre (u_i, v_i), screen
+radius ``s_i = max(fx r_i / z_i, S_MIN)``. At pixel centre p::
+
+    alpha_i(p) = min(0.99, o_i exp(-|p - (u_i, v_i)|^2 / (2 s_i^2))),   0 where below 1/255
+    T_i(p)     = prod_{j before i in z order} (1 - alpha_j(p))
+    novelty(p) = sum_i T_i alpha_i n_i          alpha(p) = 1 - prod_i (1 - alpha_i(p))
+    depth(p)   = z of the first Gaussian after which T <= 0.5 (median depth), 0 where T never gets there
+
+How it runs (no tiles, static shapes, no Python loop over Gaussians or poses; docs/renderer.md measures it):
+
+1. Project all N Gaussians. ``s_i`` is clamped below at ``S_MIN = 0.3`` px (the most DESIGN allows for
+   exact; fast mode uses the same clamp) and above at 1e6 px (only to keep infinite radii finite).
+   Gaussians with ``z_i <= near`` (``NEAR = 0.05`` m) are dropped. A Gaussian's footprint is exactly the
+   disc where ``alpha >= 1/255``, of radius ``d_i = s_i sqrt(2 ln(255 o_i))`` (at most 3.33 s_i). Its
+   window is the pixel bounding box of that disc clipped to the image, ``kx_i x ky_i`` cells: the window
+   reaches the WHOLE footprint, ``sqrt(2 ln(255 o_i))`` s_i (3.33 s_i at o = 1), whatever s_i is, so no
+   footprint is ever truncated. Transparent (o < 1/255), off-screen and culled Gaussians get no window.
+2. Capacity. At most ``max_fragments`` cells (default 64 per pixel) and, in exact mode, ``max_visible``
+   Gaussians (default 2 per pixel) are expanded per view. On overflow the FARTHEST Gaussians are dropped
+   whole: a 256-bucket histogram of log depth finds the depth at which the capacity runs out (nearer
+   buckets are kept whole, the bucket at the cut is filled in index order, farther ones are dropped), so
+   a capped view is the exact render of its nearest Gaussians. `render_stats` reports what a view needs.
+3. Fragments. Each kept window is cut into blocks of ``BLOCK = 16`` cells (row-major in the window); all
+   blocks of a view share one flat buffer (big and small footprints draw on one budget). A block's owner
+   comes from a running max over marks at each Gaussian's first block; per-block parameters are gathered
+   and the cells are ``[blocks, 16]`` arrays, the 16 lanes being the minor (vector) axis.
+4. Compositing.
+   - ``exact``: the kept Gaussians are sorted by z once (Gaussians, never fragments; ties keep index
+     order) and the buffer follows that order. A `lax.scan` walks it one block per step, carrying
+     per-pixel log transmittance, novelty and median depth. The cells of a block belong to one Gaussian,
+     so they never share a pixel: each step is the definition above, evaluated in float32.
+   - ``fast``: no sort. Each Gaussian gets one of ``n_bins`` (default 24) depth bins that adapt to the
+     view: equal shares of its fragment mass, from the same histogram. Fragments are segment-summed into
+     ``[n_bins, H*W]`` slabs of absorbance ``a = -log(1 - alpha)``, ``a n`` and ``a z``; transmittance at
+     bin starts is an exclusive prefix over bins (a small matmul). A bin contributes
+     ``T_start (1 - exp(-A)) (sum a n / A)``. So transmittance, alpha and whether a pixel has a median
+     depth are exact; novelty is exact wherever the fragments one bin puts on a pixel share one novelty;
+     depth is the absorbance-weighted mean z of the bin where T crosses 0.5.
+   Both walk their buffer in chunks and, unbatched, skip the chunks past the view's last block with
+   ``cond``, so a view costs what it uses, not its capacity.
+5. Batching and gradients. ``render`` carries a custom vmap rule: on CPU the views of a batch run as two
+   independent sequential loops (`lax.map`; each view's slabs stay in cache and its unused capacity is
+   skipped: 2.4x faster than a plain vmap on the benchmark), on other platforms (GPU) it is a plain
+   vmap. Results are the same either way, also under `shard_map`. Reverse-mode AD (`jax.grad`,
+   `jax.vjp`) goes through the plain per-view program (a custom_vjp), so both modes are differentiable
+   in opacity away from the 0.99 clip and the 1/255 cut (they are jumps); forward-mode (`jax.jvp`) is not
+   supported.
+
+``fast`` is the default (`DEFAULT_MODE`), and the planner's: its accuracy against the float64 reference
+is tested in tests/test_splat.py and measured in docs/renderer.md.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .camera import Camera
+
+NEAR = 0.05        # metres; Gaussians with z <= NEAR are dropped
+S_MIN = 0.3        # px; lower clamp on the screen radius (DESIGN allows at most 0.3 px for exact)
+ALPHA_MAX = 0.99   # per-Gaussian alpha clip
+ALPHA_MIN = 1.0 / 255.0  # alphas below this are zero
+BLOCK = 16         # cells per fragment block (one AVX-512 vector of float32)
+N_BUCKETS = 256    # log-depth histogram buckets (capacity cut, fast-mode bins)
+MODES = ("fast", "exact")
+DEFAULT_MODE = "fast"
+DEFAULT_BINS = 24
+FAST_CHUNK = 1024  # fast mode: blocks per scan step (16384 cells)
+EXACT_CHUNK = 128  # exact mode: blocks per skippable chunk of scan steps
+EXACT_UNROLL = 1   # exact mode: scan steps per loop iteration (2 brings the carry copies back)
+CPU_LANES = 2      # CPU batching: independent sequential lanes (XLA:CPU runs them on separate cores)
+
+
+class Render(NamedTuple):
+    """A rendered view. All ``[H, W]`` float32 (or ``[..., H, W]`` under vmap).
+
+    novelty: ``sum_i T_i alpha_i n_i``; alpha: ``1 - prod_i (1 - alpha_i)``; depth: median z-depth in metres,
+    0 where transmittance never falls to 0.5.
+    """
+
+    novelty: jax.Array
+    alpha: jax.Array
+    depth: jax.Array
+
+
+class RenderStats(NamedTuple):
+    """What one view needed, for choosing capacities (`render_stats`). Scalars (int32)."""
+
+    visible: jax.Array      # Gaussians with a non-empty footprint in the image
+    fragments: jax.Array    # cells their windows cover (before padding to blocks)
+    blocks: jax.Array       # blocks of BLOCK cells they need
+    kept: jax.Array         # Gaussians actually expanded under the capacities
+    kept_blocks: jax.Array  # blocks actually expanded
+
+
+def default_capacity(cam: Camera, n: int) -> tuple[int, int]:
+    """Default ``(max_visible, max_fragments)`` for an image and N Gaussians.
+
+    ``max_visible = min(N, 2 H W)``; ``max_fragments = max(64 H W, 16384)`` cells, a depth complexity of 64
+    windows per pixel (tiny images get at least 1024 blocks). Unused capacity costs memory, not time, on
+    CPU (it is skipped); the benchmark scene's densest view needs about 37 H W.
+    """
+    hw = cam.height * cam.width
+    return min(int(n), 2 * hw), max(64 * hw, 16384)
+
+
+# --------------------------------------------------------------------------------------------- screen
+
+
+class _Screen(NamedTuple):
+    """Per-Gaussian screen quantities, all ``[N]``."""
+
+    u: jax.Array        # px, screen centre
+    v: jax.Array        # px
+    z: jax.Array        # metres, camera depth (0 where culled, so it never poisons a product)
+    inv2s2: jax.Array   # 1 / (2 s^2), px^-2
+    opacity: jax.Array  # clipped to [0, 1]
+    col0: jax.Array     # int32 first window column
+    row0: jax.Array     # int32 first window row
+    kx: jax.Array       # int32 window width (0 when culled)
+    ky: jax.Array       # int32 window height (0 when culled)
+    blocks: jax.Array   # int32 blocks of BLOCK cells the window needs (0 when culled)
+    visible: jax.Array  # bool
+
+
+def _screen(g, cam: Camera, c2w, near: float) -> _Screen:
+    """Project every Gaussian and size its window to its whole footprint (module docstring, step 1)."""
+    h, w = cam.height, cam.width
+    c2w = jnp.asarray(c2w, jnp.float32)
+    rot, t = c2w[:3, :3], c2w[:3, 3]
+    # [3, N] so every per-Gaussian array below is contiguous in N (a [N, 3] layout vectorises badly);
+    # the transpose depends on the Gaussians only, so under a vmap over poses it is done once
+    mx, my, mz = jnp.asarray(g.means, jnp.float32).T
+    tc = t @ rot  # camera-frame offset: p_cam = R^T p - R^T t
+    x = mx * rot[0, 0] + my * rot[1, 0] + mz * rot[2, 0] - tc[0]
+    y = mx * rot[0, 1] + my * rot[1, 1] + mz * rot[2, 1] - tc[1]
+    z = mx * rot[0, 2] + my * rot[1, 2] + mz * rot[2, 2] - tc[2]
+    in_front = z > near
+    inv_z = 1.0 / jnp.where(in_front, z, 1.0)  # the culled stay finite; they are masked below
+    u = cam.fx * x * inv_z + cam.cx
+    v = cam.fy * y * inv_z + cam.cy
+    radii = jnp.maximum(jnp.asarray(g.radii, jnp.float32), 0.0)
+    # the upper clamp only keeps inf radii finite: at 1e6 px a footprint is flat over any image
+    s = jnp.clip(cam.fx * radii * inv_z, S_MIN, 1e6)
+    o = jnp.clip(jnp.asarray(g.opacity, jnp.float32), 0.0, 1.0)
+    # alpha >= 1/255  <=>  d <= s sqrt(2 ln(255 o)); a hair more so that rounding never cuts a live cell.
+    # Depends on opacity only: computed once under a vmap over poses.
+    reach_in_s = jnp.sqrt(2.0 * jnp.log(jnp.maximum(255.0 * o, 1.0))) * (1.0 + 1e-5)
+    reach = s * reach_in_s + 1e-4
+    # pixel j is inside iff |j + 0.5 - u| <= reach; bounds are clipped to the image before int casts
+    c0 = jnp.clip(jnp.ceil(u - reach - 0.5), 0.0, w)
+    c1 = jnp.clip(jnp.floor(u + reach - 0.5), -1.0, w - 1.0)
+    r0 = jnp.clip(jnp.ceil(v - reach - 0.5), 0.0, h)
+    r1 = jnp.clip(jnp.floor(v + reach - 0.5), -1.0, h - 1.0)
+    visible = in_front & (o >= ALPHA_MIN) & (c1 >= c0) & (r1 >= r0)
+    kx = jnp.where(visible, c1 - c0 + 1.0, 0.0).astype(jnp.int32)
+    ky = jnp.where(visible, r1 - r0 + 1.0, 0.0).astype(jnp.int32)
+    return _Screen(u=u, v=v, z=jnp.where(visible, z, 0.0), inv2s2=0.5 / (s * s), opacity=o,
+                   col0=c0.astype(jnp.int32), row0=r0.astype(jnp.int32), kx=kx, ky=ky,
+                   blocks=(kx * ky + BLOCK - 1) // BLOCK, visible=visible)
+
+
+def _exclusive_cumsum(x):
+    return jnp.cumsum(x) - x
+
+
+class _Cut(NamedTuple):
+    bucket: jax.Array  # [N] int32 log-depth bucket, N_BUCKETS for the culled
+    cut: jax.Array     # int32: buckets < cut fit whole, bucket `cut` is filled in index order
+    mass: jax.Array    # [N_BUCKETS] int32 blocks per bucket
+
+
+def _depth_cut(sc: _Screen, max_blocks: int, max_visible: int | None) -> _Cut:
+    """Where the capacities run out, nearest first (module docstring, step 2)."""
+    logz = jnp.log(jnp.where(sc.visible, sc.z, 1.0))
+    lo = jnp.min(jnp.where(sc.visible, logz, jnp.inf))
+    hi = jnp.max(jnp.where(sc.visible, logz, -jnp.inf))
+    lo = jnp.where(jnp.isfinite(lo), lo, 0.0)
+    span = jnp.maximum(jnp.where(jnp.isfinite(hi), hi, lo) - lo, 1e-6)
+    bucket = jnp.clip(jnp.floor((logz - lo) * (N_BUCKETS / span)), 0, N_BUCKETS - 1).astype(jnp.int32)
+    bucket = jnp.where(sc.visible, bucket, N_BUCKETS)  # a dump bucket for the culled
+    mass = jnp.zeros(N_BUCKETS + 1, jnp.int32).at[bucket].add(sc.blocks)[:N_BUCKETS]
+    fits = jnp.cumsum(mass) <= max_blocks
+    if max_visible is not None:
+        count = jnp.zeros(N_BUCKETS + 1, jnp.int32).at[bucket].add(1)[:N_BUCKETS]
+        fits = fits & (jnp.cumsum(count) <= max_visible)
+    return _Cut(bucket=bucket, cut=jnp.sum(fits.astype(jnp.int32)), mass=mass)
+
+
+class _Layout(NamedTuple):
+    """Where every Gaussian's blocks sit in the view's flat buffer (module docstring, step 3)."""
+
+    start: jax.Array         # [N] int32 first block
+    mark: jax.Array          # [length] int32 key of the Gaussian starting at each block, -1 elsewhere
+    total: jax.Array         # int32 blocks in use
+    plane: jax.Array | None  # [N] int32 fast mode: offset of the Gaussian's depth-bin slab
+
+
+def _marks(start, nblk, key, max_blocks: int, length: int):
+    """``[length >= max_blocks]`` buffer marks: the key of each Gaussian at its first block, -1 elsewhere;
+    a running max over them (`_owners`) gives every block's owner. ``key`` must increase with ``start``.
+    A Gaussian that does not fit whole in ``max_blocks`` is dropped whole (all later ones start beyond the
+    capacity too)."""
+    live = (nblk > 0) & (start + nblk <= max_blocks)
+    mark = jnp.full(length + 1, -1, jnp.int32).at[jnp.where(live, start, length)].set(key)
+    return mark[:length], jnp.sum(jnp.where(live, nblk, 0)), live
+
+
+def _owners(mark, first_block: int | jax.Array, size: int, carry):
+    """Keys of the Gaussians owning blocks ``[first_block, first_block + size)`` (forward fill of the
+    marks, continuing from ``carry``, the owner of the block before). Done per chunk, so a view only pays
+    for the chunks it uses."""
+    keys = jax.lax.cummax(jax.lax.dynamic_slice_in_dim(mark, first_block, size))
+    return jnp.maximum(keys, carry)
+
+
+def _fast_layout(sc: _Screen, max_blocks: int, n_bins: int, hw: int, skip: bool = False,
+                 axes: frozenset = frozenset()) -> tuple[_Layout, jax.Array]:
+    """No sort: whole buckets nearer than the cut first, then the cut bucket, each in index order. Each
+    Gaussian also gets a depth bin: equal shares of the kept fragment mass, bucket by bucket."""
+    n = sc.z.shape[-1]
+    cut = _depth_cut(sc, max_blocks, None)
+    first = sc.visible & (cut.bucket < cut.cut)
+    at_cut = sc.visible & (cut.bucket == cut.cut)
+    b_first = jnp.where(first, sc.blocks, 0)
+    b_cut = jnp.where(at_cut, sc.blocks, 0)
+    # the cut bucket is empty unless the view overflows: skip its prefix sum then
+    start_cut = _skippable(skip, jnp.any(at_cut), lambda b: jnp.sum(b_first) + _exclusive_cumsum(b), b_cut,
+                           axes)
+    start = jnp.where(first, _exclusive_cumsum(b_first), start_cut)
+    i = jnp.arange(n, dtype=jnp.int32)
+    length = -(-max_blocks // FAST_CHUNK) * FAST_CHUNK  # whole scan chunks; the tail stays unused
+    mark, total, live = _marks(start, b_first + b_cut, jnp.where(first, i, n + i), max_blocks, length)
+    kept_mass = jnp.where(jnp.arange(N_BUCKETS) <= cut.cut, cut.mass, 0)
+    before = jnp.cumsum(kept_mass) - kept_mass
+    bin_of_bucket = jnp.minimum((before * n_bins) // jnp.maximum(jnp.sum(kept_mass), 1), n_bins - 1)
+    plane = bin_of_bucket[jnp.minimum(cut.bucket, N_BUCKETS - 1)].astype(jnp.int32) * (hw + 1)
+    return _Layout(start=start, mark=mark, total=total, plane=plane), live
+
+
+def _exact_layout(sc: _Screen, max_visible: int, max_blocks: int) -> tuple[_Layout, jax.Array, jax.Array]:
+    """The nearest ``max_visible`` Gaussians sorted by z (Gaussians, never fragments), blocks in that
+    order. Returns the layout, ``ranked [C]`` (key -> Gaussian index) and the kept mask ``[C]``."""
+    n = sc.z.shape[-1]
+    cut = _depth_cut(sc, max_blocks, max_visible)
+    first = sc.visible & (cut.bucket < cut.cut)
+    at_cut = sc.visible & (cut.bucket == cut.cut)
+    # compaction with the whole buckets ahead of the cut bucket: positions [first..., at_cut...]
+    n_first = jnp.sum(first.astype(jnp.int32))
+    pos = jnp.where(first, jnp.cumsum(first.astype(jnp.int32)) - 1,
+                    jnp.where(at_cut, n_first + jnp.cumsum(at_cut.astype(jnp.int32)) - 1, max_visible))
+    pos = jnp.minimum(pos, max_visible)
+    idx = jnp.zeros(max_visible + 1, jnp.int32).at[pos].set(jnp.arange(n, dtype=jnp.int32))[:max_visible]
+    ok = jnp.zeros(max_visible + 1, bool).at[pos].set(True)[:max_visible]
+    rank = jnp.argsort(jnp.where(ok, sc.z[idx], jnp.inf), stable=True)  # ties keep index order
+    ranked, ok = idx[rank], ok[rank]
+    nblk = jnp.where(ok, sc.blocks[ranked], 0)
+    start_r = _exclusive_cumsum(nblk)
+    length = -(-max_blocks // EXACT_CHUNK) * EXACT_CHUNK
+    mark, total, live = _marks(start_r, nblk, jnp.arange(max_visible, dtype=jnp.int32), max_blocks, length)
+    start = jnp.zeros(n + 1, jnp.int32).at[jnp.where(ok, ranked, n)].set(start_r)[:n]
+    return _Layout(start=start, mark=mark, total=total, plane=None), ranked, live
+
+
+class _Blocks(NamedTuple):
+    """Per-block parameters, all ``[M]`` for M blocks of the flat buffer."""
+
+    du0: jax.Array     # u - (col0 + 0.5): the centre relative to the window's first pixel centre, px
+    dv0: jax.Array
+    inv2s2: jax.Array
+    opacity: jax.Array
+    novelty: jax.Array
+    z: jax.Array
+    slot0: jax.Array   # int32 flat index of the window's first cell (fast mode: in its bin's slab)
+    kx: jax.Array      # float32 window width
+    cells: jax.Array   # float32 cells in the window (0 for a dead block)
+    first: jax.Array   # float32 index of this block's first cell inside the window
+
+
+def _gather_blocks(sc: _Screen, novelty, layout: _Layout, gid, blk, width: int) -> _Blocks:
+    """Parameters of blocks ``blk [M]`` owned by Gaussians ``gid [M]`` (one gather per field)."""
+    slot0 = sc.row0[gid] * width + sc.col0[gid]
+    if layout.plane is not None:
+        slot0 = slot0 + layout.plane[gid]
+    cells = jnp.where(blk < layout.total, sc.kx[gid] * sc.ky[gid], 0)
+    return _Blocks(du0=sc.u[gid] - sc.col0[gid].astype(jnp.float32) - 0.5,
+                   dv0=sc.v[gid] - sc.row0[gid].astype(jnp.float32) - 0.5,
+                   inv2s2=sc.inv2s2[gid], opacity=sc.opacity[gid],
+                   novelty=jnp.asarray(novelty, jnp.float32)[gid], z=sc.z[gid], slot0=slot0,
+                   kx=jnp.maximum(sc.kx[gid], 1).astype(jnp.float32), cells=cells.astype(jnp.float32),
+                   first=((blk - layout.start[gid]) * BLOCK).astype(jnp.float32))
+
+
+def _cells(b: _Blocks, width: int, dead: int):
+    """Fragments of blocks ``b`` (fields ``[..., M]``) -> flat slot ``[..., M, BLOCK]`` (``dead`` for a dead
+    cell) and alpha ``[..., M, BLOCK]`` (0 for a dead cell): the per-pixel alpha of the module docstring."""
+    col = lambda x: x[..., None]  # noqa: E731 - per-block value against the lanes
+    c = col(b.first) + jnp.arange(BLOCK, dtype=jnp.float32)  # cell index inside the window, row-major
+    dy = jnp.floor(c / col(b.kx))                             # exact: integers far below 2^24
+    dx = c - dy * col(b.kx)
+    du, dv = dx - col(b.du0), dy - col(b.dv0)
+    live = c < col(b.cells)
+    alpha = jnp.minimum(ALPHA_MAX, col(b.opacity) * jnp.exp(-(du * du + dv * dv) * col(b.inv2s2)))
+    alpha = jnp.where(live & (alpha >= ALPHA_MIN), alpha, 0.0)
+    slot = jnp.where(live, col(b.slot0) + (dy * width + dx).astype(jnp.int32), dead)
+    return slot, alpha
+
+
+def _absorbance(alpha):
+    return -jnp.log1p(-alpha)  # alpha <= 0.99, so at most 4.6
+
+
+def _varying_axes(x) -> frozenset:
+    """The shard_map axes a value varies over (empty outside shard_map)."""
+    t = jax.typeof(x)
+    vma = getattr(t, "vma", None)
+    if vma is None:
+        vma = getattr(getattr(t, "manual_axis_type", None), "varying", frozenset())
+    return frozenset(vma)
+
+
+def _vary(tree, axes: frozenset):
+    """Cast every leaf to vary over the shard_map ``axes`` (a no-op outside shard_map, where ``axes`` is
+    empty): loop carries and `cond` branches must have identical types there."""
+    def cast(x):
+        missing = tuple(sorted(axes - _varying_axes(x)))
+        return jax.lax.pcast(x, missing, to="varying") if missing else x
+    return jax.tree_util.tree_map(cast, tree) if axes else tree
+
+
+def _skippable(skip: bool, needed, work, carry, axes: frozenset = frozenset()):
+    """``work(carry)``, or ``carry`` unchanged when ``needed`` is False and skipping is on.
+
+    Skipping makes a view's cost follow the fragments it actually has, not the capacity; it is only worth
+    it where ``cond`` really branches (unbatched), so the batched path passes ``skip=False``. ``axes``:
+    the shard_map axes the view's inputs vary over (see `_vary`)."""
+    if not skip:
+        return work(carry)
+    return jax.lax.cond(needed, lambda c: _vary(work(c), axes), lambda c: _vary(c, axes), carry)
+
+
+# ------------------------------------------------------------------------------------------ composite
+
+
+def _composite_fast(sc: _Screen, novelty, layout: _Layout, n: int, hw: int, width: int, n_bins: int,
+                    skip: bool, axes: frozenset = frozenset()):
+    size = n_bins * (hw + 1)
+    steps = layout.mark.shape[-1] // FAST_CHUNK
+
+    def step(carry, k):
+        def work(carry):
+            *slabs, last = carry
+            keys = _owners(layout.mark, k * FAST_CHUNK, FAST_CHUNK, last)
+            gid = jnp.where(keys >= 0, keys % n, 0)
+            blk = k * FAST_CHUNK + jnp.arange(FAST_CHUNK, dtype=jnp.int32)
+            b = _gather_blocks(sc, novelty, layout, gid, blk, width)
+            slot, alpha = _cells(b, width, size)  # the dead slot `size` is dropped by the sums
+            slot = slot.reshape(-1)
+            a = _absorbance(alpha)
+            # three independent segment sums into the [bins, H*W + 1] slabs; a chunk's cells come from
+            # few Gaussians, so the writes stay within a small part of each slab
+            add = lambda s, x: s.at[slot].add(x.reshape(-1), mode="drop")  # noqa: E731
+            A, AN, AZ = slabs
+            return add(A, a), add(AN, a * b.novelty[:, None]), add(AZ, a * b.z[:, None]), keys[-1]
+        return _skippable(skip, k * FAST_CHUNK < layout.total, work, carry, axes), None
+
+    zeros = jnp.zeros(size, jnp.float32)
+    init = _vary((zeros, zeros, zeros, jnp.int32(-1)), axes)
+    (A, AN, AZ, _), _ = jax.lax.scan(step, init, jnp.arange(steps, dtype=jnp.int32))
+    A, AN, AZ = (x.reshape(n_bins, hw + 1)[:, :hw] for x in (A, AN, AZ))
+    # transmittance at each bin's start: an exclusive prefix over bins, as a [bins, bins] matmul
+    strict = jnp.tril(jnp.ones((n_bins, n_bins), jnp.float32), -1)
+    t_start = jnp.exp(-(strict @ A))
+    t_end = t_start * jnp.exp(-A)
+    big = A > 1e-6
+    safe_a = jnp.where(big, A, 1.0)
+    share = jnp.where(big, -jnp.expm1(-A) / safe_a, 1.0 - 0.5 * A)  # (1 - e^-A) / A, smooth at 0
+    novelty_img = jnp.sum(t_start * AN * share, axis=0)
+    cross = big & (t_start > 0.5) & (t_end <= 0.5)
+    depth = jnp.sum(jnp.where(cross, AZ / safe_a, 0.0), axis=0)
+    return novelty_img, 1.0 - t_end[-1], depth
+
+
+def _composite_exact(sc: _Screen, novelty, layout: _Layout, ranked, hw: int, width: int, skip: bool,
+                     axes: frozenset = frozenset()):
+    """Blocks in depth order, one per scan step. A block's cells all lie in one Gaussian's window, so they
+    never share a pixel and a step is exact on its own (batching several blocks per step needs a pairwise
+    same-pixel mask, which measured 3x slower here than the extra loop steps). Steps are grouped in
+    chunks of EXACT_CHUNK so that unused capacity is skipped a chunk at a time."""
+    chunks = layout.mark.shape[-1] // EXACT_CHUNK
+
+    def block(carry, kk):
+        log_t, nov, dep = carry
+        k, key = kk
+        gid = ranked[jnp.maximum(key, 0)]
+        b = _gather_blocks(sc, novelty, layout, gid[None], k[None], width)
+        slot, alpha = _cells(b, width, hw)  # dead cells go to the spare pixel hw, with alpha 0
+        slot, alpha = slot.reshape(-1), alpha.reshape(-1)
+        a = _absorbance(alpha)
+        # update first, then read back and add the step's own absorbance again (a block's live cells have
+        # distinct pixels): reading the carry before updating it made XLA copy the whole [H*W] carry at
+        # every step (2 us per block at 64 x 112, 20 us at 256 x 456)
+        log_t = log_t.at[slot].add(-a)
+        tp = jnp.exp(log_t[slot] + a)  # transmittance in front of this Gaussian
+        cross = (tp > 0.5) & (tp * (1.0 - alpha) <= 0.5)
+        return (log_t, nov.at[slot].add(tp * alpha * b.novelty),
+                dep.at[slot].add(jnp.where(cross, b.z, 0.0))), None
+
+    def chunk(carry, c):
+        def work(carry):
+            *images, last = carry
+            ks = c * EXACT_CHUNK + jnp.arange(EXACT_CHUNK, dtype=jnp.int32)
+            keys = _owners(layout.mark, c * EXACT_CHUNK, EXACT_CHUNK, last)
+            return (*jax.lax.scan(block, tuple(images), (ks, keys), unroll=EXACT_UNROLL)[0], keys[-1])
+        return _skippable(skip, c * EXACT_CHUNK < layout.total, work, carry, axes), None
+
+    init = _vary((jnp.zeros(hw + 1, jnp.float32),) * 3 + (jnp.int32(-1),), axes)
+    (log_t, nov, dep, _), _ = jax.lax.scan(chunk, init, jnp.arange(chunks, dtype=jnp.int32))
+    return nov[:hw], 1.0 - jnp.exp(log_t[:hw]), dep[:hw]
+
+
+# ------------------------------------------------------------------------------------------ one view
+
+
+class _Config(NamedTuple):
+    mode: str
+    near: float
+    max_visible: int | None
+    max_fragments: int | None
+    n_bins: int
+    cpu_map: bool = True  # False: plain vmap on every platform (tests use it to cover the GPU path)
+
+
+def _capacities(cam: Camera, n: int, max_visible, max_fragments):
+    """(max_visible, max_blocks) with defaults."""
+    dv, df = default_capacity(cam, n)
+    c = dv if max_visible is None else int(max_visible)
+    f = df if max_fragments is None else int(max_fragments)
+    if c < 1 or f < 1:
+        raise ValueError(f"max_visible and max_fragments must be >= 1, got {max_visible}, {max_fragments}")
+    return min(c, n), -(-f // BLOCK)
+
+
+def _render_view(cfg: _Config, skip: bool, g, cam: Camera, c2w) -> Render:
+    """One view, ``c2w [4, 4]``; ``skip``: skip unused capacity with ``cond`` (unbatched callers)."""
+    n = g.means.shape[-2]
+    c, max_blocks = _capacities(cam, n, cfg.max_visible, cfg.max_fragments)
+    hw = cam.height * cam.width
+    # the shard_map axes the inputs vary over (empty outside shard_map), for the loop carries
+    axes = frozenset().union(*(_varying_axes(x) for x in jax.tree_util.tree_leaves((g, cam, c2w))))
+    sc = _screen(g, cam, c2w, cfg.near)
+    if cfg.mode == "fast":
+        layout, _ = _fast_layout(sc, max_blocks, cfg.n_bins, hw, skip, axes)
+        nov, alpha, depth = _composite_fast(sc, g.novelty, layout, n, hw, cam.width, cfg.n_bins, skip, axes)
+    else:
+        layout, ranked, _ = _exact_layout(sc, c, max_blocks)
+        nov, alpha, depth = _composite_exact(sc, g.novelty, layout, ranked, hw, cam.width, skip, axes)
+    shape = (cam.height, cam.width)
+    return Render(novelty=nov.reshape(shape), alpha=alpha.reshape(shape), depth=depth.reshape(shape))
+
+
+# ----------------------------------------------------------------------------------------- batching
+
+
+def _batch_rule(cfg: _Config, single, axis_size, in_batched, *args):
+    """vmap rule. On CPU, views run one after another (`lax.map`, in CPU_LANES independent loops): each
+    view's fragments and slabs then stay in cache and `cond` skips its unused capacity; a plain vmap of the
+    same program took 2.4x longer on the benchmark (docs/renderer.md). On other platforms (GPU), plain
+    vmap, which is what they want."""
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    flags = jax.tree_util.tree_leaves(in_batched)
+    xs = [x for x, b in zip(leaves, flags) if b]
+
+    def rebuild(batched):
+        it = iter(batched)
+        return jax.tree_util.tree_unflatten(tree, [next(it) if b else x for x, b in zip(leaves, flags)])
+
+    def cpu(*xs):
+        one = lambda xs: single(*rebuild(xs))  # noqa: E731
+        lanes = max(1, min(CPU_LANES, axis_size))
+        if lanes == 1:
+            return jax.lax.map(one, list(xs))
+        # independent sequential loops over slices of the batch: the executor can run them concurrently
+        bounds = [axis_size * i // lanes for i in range(lanes + 1)]
+        parts = [jax.lax.map(one, [x[lo:hi] for x in xs]) for lo, hi in zip(bounds[:-1], bounds[1:])]
+        return jax.tree_util.tree_map(lambda *p: jnp.concatenate(p), *parts)
+
+    def other(*xs):
+        return jax.vmap(lambda *xs: _render_view(cfg, False, *rebuild(xs)))(*xs)
+
+    out = jax.lax.platform_dependent(*xs, cpu=cpu, default=other) if cfg.cpu_map else other(*xs)
+    return out, jax.tree_util.tree_map(lambda _: True, out)
+
+
+@functools.lru_cache(maxsize=None)
+def _renderer(cfg: _Config):
+    """The jitted renderer for one static configuration: custom_vjp (reverse mode through the plain
+    per-view function) around custom_vmap (the batching rule above)."""
+    view = functools.partial(_render_view, cfg, True)
+
+    @jax.custom_batching.custom_vmap
+    def batched_ok(g, cam, c2w):
+        return view(g, cam, c2w)
+
+    batched_ok.def_vmap(lambda axis_size, in_batched, *args: _batch_rule(cfg, batched_ok, axis_size,
+                                                                         in_batched, *args))
+
+    @jax.custom_vjp
+    def fn(g, cam, c2w):
+        return batched_ok(g, cam, c2w)
+
+    def fwd(g, cam, c2w):
+        return jax.vjp(view, g, cam, c2w)
+
+    fn.defvjp(fwd, lambda pullback, ct: pullback(ct))
+    return jax.jit(fn)
+
+
+# ------------------------------------------------------------------------------------------ public API
+
+
+def _check_mode(mode):
+    if mode not in MODES:
+        raise ValueError(f"unknown render mode {mode!r}; use one of {MODES}")
+
+
+def _as_arrays(tree):
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), tree)
+
+
+def render(g, cam: Camera, c2w, mode: str = DEFAULT_MODE, *, near: float = NEAR, max_visible: int | None = None,
+           max_fragments: int | None = None, n_bins: int = DEFAULT_BINS) -> Render:
+    """Render Gaussians ``g`` from pose ``c2w [4, 4]`` with camera ``cam`` (module docstring).
+
+    Args:
+      g: `Gaussians` with ``means [N, 3]`` m, ``radii [N]`` m, ``opacity [N]``, ``novelty [N]``.
+      cam: intrinsics; the output is ``[cam.height, cam.width]``.
+      c2w: ``[4, 4]`` camera-to-world (OpenCV camera axes).
+      mode: ``"fast"`` (the default, depth bins) or ``"exact"`` (per-pixel depth order exact).
+      near: metres; Gaussians with z <= near are dropped.
+      max_visible: ``exact`` only: at most this many Gaussians are sorted and expanded (default
+        `default_capacity`).
+      max_fragments: footprint cells expanded per view, rounded up to blocks of 16 (default
+        `default_capacity`). Over a capacity the farthest Gaussians are dropped (module docstring).
+      n_bins: ``fast`` only: depth bins per view.
+
+    Returns: `Render` (novelty, alpha, depth), each ``[H, W]`` float32. jit-able, vmap-able over any
+    argument and reverse-mode differentiable (not forward-mode); mode, near, bins and capacities are
+    static (a new value compiles a new program). Raises ValueError for an unknown mode or a capacity < 1.
+    """
+    _check_mode(mode)
+    if int(n_bins) < 1:
+        raise ValueError(f"n_bins must be >= 1, got {n_bins}")
+    _capacities(cam, g.means.shape[-2], max_visible, max_fragments)  # fail early on bad capacities
+    cfg = _Config(mode=mode, near=float(near), max_visible=None if max_visible is None else int(max_visible),
+                  max_fragments=None if max_fragments is None else int(max_fragments), n_bins=int(n_bins))
+    return _renderer(cfg)(_as_arrays(g), _as_arrays(cam), jnp.asarray(c2w, jnp.float32))
+
+
+@functools.partial(jax.jit, static_argnames=("near", "max_fragments"))
+def render_stats(g, cam: Camera, c2w, *, near: float = NEAR, max_fragments: int | None = None) -> RenderStats:
+    """Capacity diagnostics of one view ``c2w [4, 4]`` for `fast` mode (`RenderStats`): what the view
+    needs and what the fragment capacity keeps. vmap it over poses to size ``max_fragments``."""
+    _, max_blocks = _capacities(cam, g.means.shape[-2], None, max_fragments)
+    sc = _screen(g, cam, c2w, near)
+    layout, live = _fast_layout(sc, max_blocks, 1, 0)
+    return RenderStats(visible=jnp.sum(sc.visible.astype(jnp.int32)), fragments=jnp.sum(sc.kx * sc.ky),
+                       blocks=jnp.sum(sc.blocks), kept=jnp.sum(live.astype(jnp.int32)), kept_blocks=layout.total)
