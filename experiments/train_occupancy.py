@@ -1,0 +1,141 @@
+"""Train the shipped occupancy checkpoint (`small` preset) and report it against the `carving` baseline.
+
+    python experiments/train_occupancy.py                  # the shipped run (<= 60 min on 2 CPU cores)
+    python experiments/train_occupancy.py --smoke          # a 2-minute check of the whole pipeline
+
+Data: `magijax.occupancy.data` examples from the 9 training bundled scenes + procedural shapes, cached as
+npz shards under ``--cache`` (resumable); validation on the 3 held-out scenes of `data.VAL_SCENES`.
+Training: `magijax.occupancy.train.train`, whole state checkpointed to ``--run-dir`` every 3 minutes (rerun
+the same command to resume). Outputs: ``checkpoints/occupancy_small.{msgpack,json}`` (weights, config, sha256,
+training time, validation metrics), ``docs/occupancy_loss.png`` and ``docs/occupancy_results.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def load_average() -> list[float]:
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return []
+
+
+def plot_history(history: dict, path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    ax.plot(history["step"], history["loss"], label="train BCE (EMA)")
+    if history["val"]:
+        ax.plot([v["step"] for v in history["val"]], [v["bce"] for v in history["val"]], "o-",
+                label="validation BCE (held-out scenes)")
+    ax.set_xlabel("step")
+    ax.set_ylabel("BCE (nats)")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="small")
+    ap.add_argument("--train-examples", type=int, default=2400)
+    ap.add_argument("--val-examples", type=int, default=300)
+    ap.add_argument("--procedural", type=int, default=120, help="procedural training scenes")
+    ap.add_argument("--steps", type=int, default=1200)
+    ap.add_argument("--batch", type=int, default=4, help="examples per step")
+    ap.add_argument("--queries", type=int, default=512, help="queries per example per step")
+    ap.add_argument("--lr", type=float, default=2e-3)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--budget-min", type=float, default=48.0, help="stop training after this many minutes")
+    ap.add_argument("--cache", default=str(ROOT / "runs" / "occupancy_data"))
+    ap.add_argument("--run-dir", default=str(ROOT / "runs" / "occupancy_train"))
+    ap.add_argument("--out", default=str(ROOT / "checkpoints" / "occupancy_small"))
+    ap.add_argument("--docs", default=str(ROOT / "docs"))
+    ap.add_argument("--smoke", action="store_true", help="tiny data and 60 steps, outputs under runs/smoke")
+    args = ap.parse_args(argv)
+    if args.smoke:
+        args.train_examples, args.val_examples, args.procedural, args.steps = 40, 12, 4, 60
+        args.cache, args.run_dir = str(ROOT / "runs" / "smoke" / "data"), str(ROOT / "runs" / "smoke" / "train")
+        args.out, args.docs = str(ROOT / "runs" / "smoke" / "occupancy_small"), str(ROOT / "runs" / "smoke")
+
+    from magijax.occupancy import data as D
+    from magijax.occupancy import model as M
+    from magijax.occupancy import train as T
+
+    cfg = M.preset(args.preset)
+    dcfg = D.DataConfig(global_points=cfg.global_points, local_k=cfg.local_k, local_scales=cfg.local_scales,
+                        downsample=cfg.downsample)
+    tcfg = T.TrainConfig(steps=args.steps, batch_examples=args.batch, queries_per_example=args.queries, lr=args.lr,
+                         seed=args.seed, eval_every=400 if not args.smoke else 30, eval_examples=48)
+    print(f"config: {cfg}\ndata: {dcfg}\ntrain: {tcfg}\nload average at start: {load_average()}", flush=True)
+
+    t0 = time.time()
+    train_data = D.generate_split("train", args.train_examples, dcfg, args.cache, args.seed, args.procedural)
+    val_data = D.generate_split("val", args.val_examples, dcfg, args.cache, args.seed)
+    t_data = time.time() - t0
+    print(f"data ready in {t_data:.0f} s: {len(train_data['queries'])} train / {len(val_data['queries'])} val "
+          f"examples; load {load_average()}", flush=True)
+
+    graphdef, params = M.init_model(cfg, args.seed)
+    n_params = M.count_params(params)
+    print(f"model {cfg.name}: {n_params} parameters", flush=True)
+    budget = None if args.budget_min <= 0 else 60.0 * args.budget_min
+    params, history = T.train(graphdef, params, cfg, tcfg, train_data, val_data, args.run_dir, time_budget_s=budget)
+    t_train = history["wall_s"]
+    load_end = load_average()
+
+    t1 = time.time()
+    ev = T.evaluate(graphdef, params, cfg, val_data, geometry_only=True)
+    t_eval = time.time() - t1
+    summary = {name: {part: {k: round(v, 4) if isinstance(v, float) else v for k, v in m.items()}
+                      for part, m in res.items()} for name, res in ev.items()}
+    results = {"preset": cfg.name, "n_params": n_params, "paper_preset_params": M.count_params(M.init_model(M.PAPER)[1]),
+               "train_scenes": list(D.TRAIN_SCENES), "procedural_scenes": args.procedural,
+               "val_scenes": list(D.VAL_SCENES), "train_examples": int(len(train_data["queries"])),
+               "val_examples": int(len(val_data["queries"])), "queries_per_example": int(dcfg.n_queries),
+               "steps_done": history["last_step"], "steps_planned": tcfg.steps,
+               "data_wall_s": round(t_data, 1), "train_wall_s": round(t_train, 1), "eval_wall_s": round(t_eval, 1),
+               "load_average_end": load_end, "machine": f"{platform.machine()} {os.cpu_count()} CPUs",
+               "shell_fraction": D.SHELL_FRACTION, "bce_eps": T.BCE_EPS, "metrics": summary,
+               "history_val": history["val"], "data_config": dcfg.to_dict(), "train_config": tcfg.to_dict()}
+    M.save_checkpoint(args.out, cfg, params, meta={k: results[k] for k in (
+        "train_scenes", "procedural_scenes", "val_scenes", "train_examples", "steps_done", "data_wall_s",
+        "train_wall_s", "load_average_end", "machine", "shell_fraction")} | {
+        "val": {name: summary[name]["all"] for name in summary}})
+    docs = Path(args.docs)
+    docs.mkdir(parents=True, exist_ok=True)
+    (docs / "occupancy_results.json").write_text(json.dumps(results, indent=1))
+    plot_history(history, docs / "occupancy_loss.png",
+                 f"occupancy {cfg.name} ({n_params} params): {history['last_step']} steps, "
+                 f"{t_train / 60:.1f} min train, data step {t_data / 60:.1f} min (cache load if cached), 2-core CPU")
+    print("\n| backend | BCE | IoU@0.5 | near precision | near recall |\n|---|---|---|---|---|")
+    for name in ("learned", "learned_geometry_only", "carving", "carving_free_wins", "carving_calibrated"):
+        if name not in summary:
+            continue
+        m = summary[name]["all"]
+        print(f"| {name} | {m['bce']:.4f} | {m['iou']:.3f} | {m['near_precision']:.3f} | {m['near_recall']:.3f} |")
+    print(f"\ndata {t_data / 60:.1f} min, training {t_train / 60:.1f} min ({history['last_step']} steps), "
+          f"final eval {t_eval:.0f} s; load average {load_end}", flush=True)
+    return results
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,122 @@
+"""Occupancy training: offline steps reduce the loss, the online carving step, metrics, resumable state."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from magijax.occupancy import data as D
+from magijax.occupancy import train as T
+from magijax.occupancy.mapping import MapState, init_map
+from magijax.occupancy.model import init_model
+from test_occupancy_model import TINY
+
+DCFG = D.DataConfig(capacity=1024, history=8, points_per_view=128, n_queries=256, min_views=2, max_views=4,
+                    global_points=TINY.global_points, local_k=TINY.local_k, local_scales=TINY.local_scales,
+                    downsample=TINY.downsample)
+
+
+@pytest.fixture(scope="module")
+def tiny_data():
+    task = D.procedural_task("blocks", 5)
+    rng = np.random.default_rng(0)
+    data = D.stack_examples([D.make_example(task, DCFG, rng) for _ in range(2)])
+    data["task"] = np.zeros(2, np.int32)
+    data["task_names"] = np.array([task.scene.name])
+    return data
+
+
+def test_examples_are_consistent(tiny_data):
+    d = tiny_data
+    assert d["points"].shape == (2, 1024, 3) and d["queries"].shape == (2, 256, 3)
+    assert d["nb_idx"].shape == (2, 256, 3, TINY.local_k)
+    assert np.all(d["near"][:, 128:]) and not np.any(d["near"][:, :128])  # uniform half first
+    assert 0.05 < d["labels"].mean() < 0.95
+    # stored points are back-projected depth in the scene-box frame: valid ones lie within the box (+ margin)
+    pts = d["points"][d["valid"]]
+    assert len(pts) > 0 and np.abs(pts).max() < 3.0
+
+
+def test_a_few_train_steps_reduce_the_loss_on_a_tiny_fixed_batch(tiny_data):
+    graphdef, params = init_model(TINY, seed=0)
+    tcfg = T.TrainConfig(steps=20, batch_examples=2, queries_per_example=256, lr=1e-2, warmup=1, augment=False)
+    opt = T.make_optimizer(tcfg)
+    step = T.make_train_step(graphdef, TINY, tcfg, opt)
+    data = {k: jnp.asarray(tiny_data[k]) for k in T._MODEL_KEYS}
+
+    def full_loss(p):
+        prob = T.predict_examples(graphdef, p, TINY, tiny_data, batch=2)
+        return T.occupancy_metrics(prob, tiny_data["labels"], tiny_data["near"], eps=1e-7)["bce"]
+
+    before = full_loss(params)
+    opt_state = opt.init(params)
+    for i in range(tcfg.steps):
+        params, opt_state, loss = step(params, opt_state, data, jax.random.PRNGKey(i))
+    assert np.isfinite(float(loss))
+    after = full_loss(params)
+    assert after < 0.8 * before, (before, after)
+
+
+def test_metrics_on_a_hand_checked_case():
+    prob = np.array([0.9, 0.2, 0.6, 0.5, 0.1])
+    labels = np.array([1, 1, 0, 1, 0])
+    near = np.array([True, True, True, False, False])
+    m = T.occupancy_metrics(prob, labels, near)
+    # predicted occupied (p > 0.5): {0, 2}; true: {0, 1, 3}: IoU = 1 / 4
+    assert m["iou"] == pytest.approx(0.25)
+    assert m["near_precision"] == pytest.approx(0.5) and m["near_recall"] == pytest.approx(0.5)
+    expect = -np.mean(np.log([0.9, 0.2, 0.4, 0.5, 0.9]))
+    assert m["bce"] == pytest.approx(expect)
+    # carving's hard 0 on an occupied query costs -log(eps)
+    assert T.occupancy_metrics(np.array([0.0]), np.array([1]), np.array([True]))["bce"] == pytest.approx(-np.log(T.BCE_EPS))
+
+
+def plane_map(n_proxies=64):
+    """A map of a z = 0 plane seen from above, proxies above (free) and on (surface) the plane."""
+    rng = np.random.default_rng(4)
+    state = init_map(256, 4, n_proxies, np.array([[-5.0, -5.0, -1.0], [5.0, 5.0, 4.0]]), points_per_view=128)
+    pts = np.concatenate([rng.uniform(-5, 5, (200, 2)), np.zeros((200, 1))], 1).astype(np.float32)
+    state = state.replace(points=state.points.at[:200].set(pts), point_count=jnp.int32(200),
+                          cameras=state.cameras.at[0].set(jnp.array([0.0, 0.0, 3.0])), camera_count=jnp.int32(1))
+    proxies = np.concatenate([rng.uniform(-4, 4, (n_proxies, 2)), np.zeros((n_proxies, 1))], 1).astype(np.float32)
+    proxies[: n_proxies // 2, 2] = rng.uniform(1.0, 3.0, n_proxies // 2)  # above: free
+    n_free = np.zeros(n_proxies, np.int32)
+    n_free[: n_proxies // 2] = 1
+    n_surface = 1 - n_free
+    return state.replace(n_free=jnp.asarray(n_free), n_surface=jnp.asarray(n_surface)), proxies
+
+
+def test_online_step_learns_carving_labels_inside_jit():
+    graphdef, params = init_model(TINY, seed=1)
+    opt = optax.adam(1e-2)
+    step = jax.jit(T.make_online_train_step(graphdef, TINY, opt, n_samples=32))
+    state, proxies = plane_map()
+    opt_state = opt.init(params)
+    losses = []
+    for i in range(15):
+        params, opt_state, loss = step(params, opt_state, state, proxies, jax.random.PRNGKey(i))
+        losses.append(float(loss))
+    assert np.all(np.isfinite(losses))
+    assert np.mean(losses[-3:]) < 0.7 * np.mean(losses[:3])
+    # no label yet: loss 0, parameters and optimizer state unchanged
+    blank = state.replace(n_free=jnp.zeros_like(state.n_free), n_surface=jnp.zeros_like(state.n_surface))
+    p2, o2, loss = step(params, opt_state, blank, proxies, jax.random.PRNGKey(99))
+    assert float(loss) == 0.0
+    for a, b in zip(jax.tree_util.tree_leaves((params, opt_state)), jax.tree_util.tree_leaves((p2, o2))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_run_state_round_trip_and_mismatch(tmp_path):
+    graphdef, params = init_model(TINY, seed=2)
+    opt = optax.adamw(1e-3)
+    opt_state = opt.init(params)
+    key = jax.random.PRNGKey(7)
+    path = tmp_path / "run_state.npz"
+    T.save_run_state(path, params, opt_state, 12, key, {"loss": [0.5]}, {"a": 1})
+    p2, o2, k2, step, hist = T.load_run_state(path, params, opt_state, jax.random.PRNGKey(0), {"a": 1})
+    assert step == 12 and hist == {"loss": [0.5]}
+    for a, b in zip(jax.tree_util.tree_leaves((params, opt_state, key)), jax.tree_util.tree_leaves((p2, o2, k2))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="another configuration"):
+        T.load_run_state(path, params, opt_state, key, {"a": 2})
