@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -18,12 +17,11 @@ import numpy as np
 
 
 def _scene_names(scenes_dir: str | None) -> list[tuple[str, Path]]:
-    from .scene import BUNDLED_DIR, MESH_SUFFIXES
+    from .scene import MESH_SUFFIXES, scene_folders
 
     rows = []
-    folders = [Path(d) for d in (scenes_dir, os.environ.get("MAGIJAX_SCENES")) if d] + [BUNDLED_DIR]
     seen = set()
-    for folder in folders:
+    for folder in scene_folders(scenes_dir):
         if not folder.is_dir():
             continue
         for p in sorted(folder.iterdir()):

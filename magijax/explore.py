@@ -44,7 +44,7 @@ from .occupancy.train import make_online_train_step
 from .planner import PlannerConfig, PlanState, make_plan_step, refresh_occupancy
 from .policies import NO_ACTION, check_policy, frontier_action, proxy_neighbours, random_action
 from .scene import Scene, load_scene
-from .splat import render
+from .splat import DEFAULT_MODE, render
 from .sensor import DEFAULT_MAX_RANGE_FRACTION, backproject, capture_depth, segment_hits_mesh
 
 OCCUPANCY_BACKENDS = ("learned", "carving", "oracle")
@@ -199,7 +199,7 @@ def _build(scene: Scene, cfg: ExploreConfig, policy: str, seed: int):
         # The authors mark Gaussians against the depth rendered from the visited pose, with the opacities the
         # planner used to choose it, so an imagined gain is consumed once it is collected; the real depth
         # also marks what the sensor saw in front of or on the true surface.
-        rendered = render(g, cam_plan, c2w, mode=cfg.mode) if cfg.mode else render(g, cam_plan, c2w)
+        rendered = render(g, cam_plan, c2w, mode=cfg.mode or DEFAULT_MODE)
         nov = mark_observed(g, cam_plan, c2w, rendered.depth, tolerance)
         nov = mark_observed(g.replace(novelty=nov), cam_plan, c2w, depth, tolerance)
         return agent.replace(map=m, gaussians=g.replace(novelty=nov))

@@ -177,6 +177,11 @@ def _mesh_in(folder: Path, name: str) -> Path | None:
     return None
 
 
+def scene_folders(scenes_dir: str | os.PathLike | None = None) -> list[Path]:
+    """Folders searched for scene names, in order: ``scenes_dir``, ``$MAGIJAX_SCENES``, the bundled scenes."""
+    return [Path(d) for d in (scenes_dir, os.environ.get("MAGIJAX_SCENES")) if d] + [BUNDLED_DIR]
+
+
 def find_scene(name_or_path: str | os.PathLike, scenes_dir: str | os.PathLike | None = None) -> Path:
     """Resolve a scene name or mesh path to a mesh file.
 
@@ -194,7 +199,7 @@ def find_scene(name_or_path: str | os.PathLike, scenes_dir: str | os.PathLike | 
         raise FileNotFoundError(f"no mesh file ({', '.join(MESH_SUFFIXES)}) in scene folder {p}")
     if looks_like_path:
         raise FileNotFoundError(f"mesh file not found: {p}")
-    folders = [Path(d) for d in (scenes_dir, os.environ.get("MAGIJAX_SCENES")) if d] + [BUNDLED_DIR]
+    folders = scene_folders(scenes_dir)
     for folder in folders:
         if folder.is_dir():
             found = _mesh_in(folder, s)
