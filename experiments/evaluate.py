@@ -2,11 +2,15 @@
 
     python experiments/evaluate.py --out runs/eval [--scenes castle_60m,...] [--starts 0,1,2] [--steps 100]
                                    [--policies magician,greedy,random,frontier] [--preset cpu] [--nb 10 --nd 10]
+                                   [--workers 2]
 
 Each episode writes OUT/<scene>/<policy>_start<k>.json (its metrics.json) as soon as it ends; a rerun skips
-episodes already written, so an interrupted evaluation loses at most the episode in flight. At the end (and
-with --table-only) it prints a Markdown table of means per policy and per scene, and the wall time per
-100-step episode.
+episodes already written, so an interrupted evaluation loses at most the episode in flight. Episodes run in
+the order start, scene, policy, so the first start of every scene is done first. ``--workers N`` runs N
+processes, each pinned to one CPU core with single-threaded XLA (on this 2-core machine two pinned workers
+finish about 1.8x more episodes per hour than one process using both cores); each worker's wall times are
+then single-core times. At the end (and with --table-only) it prints Markdown tables of means per policy
+and per scene, and the wall time per 100-step episode.
 """
 
 from __future__ import annotations
@@ -14,6 +18,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -28,9 +34,13 @@ def run(args) -> None:
     from magijax import explore, load_scene
 
     out = Path(args.out)
-    todo = [(s, p, k) for s in args.scenes for k in args.starts for p in args.policies
+    todo = [(s, p, k) for k in args.starts for s in args.scenes for p in args.policies
             if not (out / s / f"{p}_start{k}.json").is_file()]
-    print(f"{len(todo)} episodes to run ({args.preset} preset, {args.steps} steps), results in {out}/", flush=True)
+    if args.shard is not None:
+        todo = todo[args.shard::args.workers]
+    tag = "" if args.shard is None else f"worker {args.shard}: "
+    print(f"{tag}{len(todo)} episodes to run ({args.preset} preset, {args.steps} steps), results in {out}/",
+          flush=True)
     scenes = {}
     for i, (s, p, k) in enumerate(todo):
         scene = scenes.setdefault(s, load_scene(s))
@@ -42,11 +52,32 @@ def run(args) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         m = ep.metrics()
         m["load_avg"] = os.getloadavg()[0]
+        m["workers"] = args.workers
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps(m))
         tmp.replace(path)  # atomic: a killed run never leaves a half-written result
-        print(f"[{i + 1}/{len(todo)}] {s:22s} {p:9s} start {k}: AUC {ep.auc:.3f} final {ep.final_coverage:.3f} "
+        print(f"{tag}[{i + 1}/{len(todo)}] {s:22s} {p:9s} start {k}: AUC {ep.auc:.3f} final {ep.final_coverage:.3f} "
               f"refused {ep.refusals:3d}  {time.perf_counter() - t:6.1f} s", flush=True)
+
+
+def run_workers(args) -> None:
+    """Run ``args.workers`` pinned single-threaded copies of this script on disjoint shards and wait."""
+    cores = sorted(os.sched_getaffinity(0))
+    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false"
+                                      " intra_op_parallelism_threads=1").strip())
+    procs = []
+    for i in range(args.workers):
+        core = cores[i % len(cores)]
+        cmd = [sys.executable, __file__] + [a for a in sys.argv[1:]] + ["--shard", str(i)]
+        procs.append(subprocess.Popen(cmd, env=env, preexec_fn=lambda c=core: os.sched_setaffinity(0, {c})))
+    try:
+        codes = [p.wait() for p in procs]
+    except KeyboardInterrupt:
+        for p in procs:
+            p.terminate()
+        raise
+    if any(codes):
+        raise SystemExit(f"a worker failed (exit codes {codes}); rerun to resume")
 
 
 def table(args) -> str:
@@ -71,6 +102,14 @@ def table(args) -> str:
         ref = np.mean([x[5] for x in r])
         wall = np.mean([x[3] * 100.0 / x[4] for x in r])
         lines.append(f"| {p} | {len(r)} | {auc:.3f} | {fin:.3f} | {ref:.1f} | {wall:.0f} |")
+    lines += ["", "Wall seconds per 100-step episode (mean over starts):", "",
+              "| scene | " + " | ".join(args.policies) + " |", "|---|" + "---|" * len(args.policies)]
+    for s in args.scenes:
+        cells = []
+        for p in args.policies:
+            r = [x for x in rows.get(p, []) if x[0] == s]
+            cells.append(f"{np.mean([x[3] * 100.0 / x[4] for x in r]):.0f}" if r else "-")
+        lines.append(f"| {s} | " + " | ".join(cells) + " |")
     lines += ["", "| scene | " + " | ".join(f"{p} AUC / final" for p in args.policies) + " |",
               "|---|" + "---|" * len(args.policies)]
     for s in args.scenes:
@@ -96,12 +135,21 @@ def main():
     ap.add_argument("--nf", type=int, default=None)
     ap.add_argument("--occupancy", default=None)
     ap.add_argument("--table-only", action="store_true")
+    ap.add_argument("--workers", type=int, default=1, help="parallel pinned single-threaded processes")
+    ap.add_argument("--shard", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     args.scenes = [s for s in args.scenes.split(",") if s]
     args.policies = [p for p in args.policies.split(",") if p]
     args.starts = [int(k) for k in args.starts.split(",") if k]
+    if args.workers < 1:
+        ap.error("--workers must be >= 1")
     if not args.table_only:
-        run(args)
+        if args.workers > 1 and args.shard is None:
+            run_workers(args)
+        else:
+            run(args)
+    if args.shard is not None:
+        return
     print(table(args))
 
 

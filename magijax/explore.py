@@ -68,6 +68,8 @@ class ExploreConfig:
       mode: renderer mode (None = `render`'s default).
       online_lr: AdamW learning rate of the one online step per planning step on carving labels (learned
         occupancy only; 0 disables online training).  online_samples: labelled proxies per online step.
+      occupancy_budget: proxies whose occupancy is recomputed per step (None: all; see
+        `planner.refresh_occupancy`).
     """
 
     plan_height: int = 64
@@ -88,13 +90,14 @@ class ExploreConfig:
     mode: str | None = None
     online_lr: float = 1e-4
     online_samples: int = 512
+    occupancy_budget: int | None = None
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
 
 PRESETS = {
-    "cpu": ExploreConfig(),
+    "cpu": ExploreConfig(occupancy_budget=2048),
     "paper": ExploreConfig(plan_height=256, plan_width=456, sensor_height=256, sensor_width=456,
                            n_proxies=800_000, surface_capacity=65_536, points_per_view=2048),
     # small sizes for tests and smoke runs
@@ -183,14 +186,15 @@ def _build(scene: Scene, cfg: ExploreConfig, policy: str, seed: int):
         optimizer = optax.adamw(cfg.online_lr)
         online = make_online_train_step(backend.graphdef, backend.cfg, optimizer, n_samples=cfg.online_samples)
         opt_state = optimizer.init(params)
-    plan_cfg = dataclasses.replace(plan_cfg, occupancy=backend, online_train=online)
+    plan_cfg = dataclasses.replace(plan_cfg, occupancy=backend, online_train=online,
+                                   occupancy_budget=cfg.occupancy_budget)
 
     def plan_state(agent: Agent, first_ok) -> PlanState:
         return PlanState.create(plan_cfg, agent.gaussians, agent.pose, first_ok=first_ok, map=agent.map,
                                 params=agent.params, opt_state=agent.opt_state)
 
     def absorb(agent: Agent, st: PlanState) -> Agent:
-        return agent.replace(gaussians=st.gaussians, params=st.params, opt_state=st.opt_state)
+        return agent.replace(gaussians=st.gaussians, map=st.map, params=st.params, opt_state=st.opt_state)
 
     @jax.jit
     def observe(agent: Agent, c2w, depth) -> Agent:

@@ -51,6 +51,7 @@ from flax import struct
 
 from .actions import ActionSpace, legal_moves
 from .camera import Camera
+from .gaussians import opacity_from_occupancy
 from .gain import coverage_gain, mark_observed
 from .splat import render
 
@@ -469,6 +470,9 @@ class PlannerConfig:
       online_train: an `occupancy.make_online_train_step(...)` function; when given (learned backend only),
         `plan_step` first takes one optimizer step of the model on the map's carving labels, so training,
         querying and searching are one compiled program.
+      occupancy_budget: proxies whose occupancy is recomputed per step (None: all of them). With a budget
+        the step recomputes the ``occupancy_budget`` proxies seen since their last query first (stalest
+        first), then the stalest others; the rest keep their opacity. See `refresh_occupancy`.
     """
 
     cam: Camera
@@ -484,6 +488,7 @@ class PlannerConfig:
     view_cache: bool = True
     occupancy: Any = None
     online_train: Any = None
+    occupancy_budget: int | None = None
 
 
 @struct.dataclass
@@ -536,15 +541,40 @@ class PlanState:
 
 def refresh_occupancy(config: PlannerConfig, state: PlanState, key) -> PlanState:
     """The occupancy part of `plan_step`: (a) one online training step when configured, (b) occupancy of
-    every Gaussian centre -> opacities. Pure; the policies that do not plan call it too, so every policy
-    sees the same imagined map."""
+    the Gaussian centres -> opacities. Pure; the policies that do not plan call it too, so every policy
+    sees the same imagined map.
+
+    Proxies never seen by the agent (``map.seen_at == 0``: never inside a view frustum within the sensor
+    range) have no occupancy: they stay at 0.5 and are not Gaussians (opacity 0), as in the authors' code.
+    With ``config.occupancy_budget = M < N`` only M proxies are recomputed: first those seen since their
+    last query (``seen_at > queried_at``), stalest first, then the stalest of the others; ``map.queried_at``
+    records when. Without a budget every proxy is recomputed each step.
+    """
     params, opt_state, loss = state.params, state.opt_state, jnp.float32(0.0)
     if config.online_train is not None:
         params, opt_state, loss = config.online_train(params, opt_state, state.map, state.gaussians.means, key)
-    g = state.gaussians
+    g, m = state.gaussians, state.map
     if config.occupancy is not None:
-        g = g.with_occupancy(config.occupancy.query(params, state.map, g.means))
-    return state.replace(gaussians=g, params=params, opt_state=opt_state, loss=loss)
+        n = g.means.shape[0]
+        seen = m.seen_at > 0
+        budget = n if config.occupancy_budget is None else min(int(config.occupancy_budget), n)
+        if budget < 1:
+            raise ValueError(f"occupancy_budget must be >= 1, got {config.occupancy_budget}")
+        if budget == n:
+            prob = jnp.where(seen, config.occupancy.query(params, m, g.means), 0.5)
+            g = g.with_occupancy(prob)
+            m = m.replace(queried_at=jnp.where(seen, m.camera_count, m.queried_at))
+        else:
+            age = (m.camera_count - m.queried_at).astype(jnp.float32)
+            due = m.seen_at > m.queried_at
+            # due proxies first (stalest first), then the other seen ones (stalest first), never-seen last
+            score = jnp.where(seen, age + jnp.where(due, 1e6, 0.0), -1.0)
+            _, rows = jax.lax.top_k(score, budget)
+            prob = jnp.where(seen[rows], config.occupancy.query_rows(params, m, g.means, rows), 0.5)
+            g = g.replace(opacity=g.opacity.at[rows].set(opacity_from_occupancy(prob)))
+            m = m.replace(queried_at=m.queried_at.at[rows].set(jnp.where(seen[rows], m.camera_count,
+                                                                        m.queried_at[rows])))
+    return state.replace(gaussians=g, map=m, params=params, opt_state=opt_state, loss=loss)
 
 
 def make_plan_step(config: PlannerConfig):

@@ -57,8 +57,11 @@ def test_one_program_trains_queries_and_plans():
     for a, b in zip(leaves_new, jax.tree_util.tree_leaves(want_params)):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
     # (b) opacities = the > 0.5 rule on the trained model's occupancy of the proxies
+    # (never-seen proxies stay at 0.5 and are not Gaussians)
     prob = jax.jit(backend.query)(want_params, state.map, jnp.asarray(proxies))
-    want_opacity = np.where(np.asarray(prob) > 0.5, np.asarray(prob), 0.0)
+    seen = np.asarray(state.map.seen_at) > 0
+    assert 0 < seen.sum() < len(seen)
+    want_opacity = np.where(seen & (np.asarray(prob) > 0.5), np.asarray(prob), 0.0)
     np.testing.assert_allclose(new_state.gaussians.opacity, want_opacity, atol=1e-5)
     # (c) the plan is the beam search over those Gaussians
     ref = beam_search(new_state.gaussians, CAM, state.pose, cfg.space, 3, 2, d_th=5.0, tolerance=0.5)
@@ -74,5 +77,46 @@ def test_without_training_the_query_still_sets_opacities():
     cfg = dataclasses.replace(cfg, online_train=None)
     new_state, _ = jax.jit(make_plan_step(cfg))(state, jax.random.PRNGKey(0))
     prob = np.asarray(jax.jit(backend.query)(state.params, state.map, jnp.asarray(proxies)))
-    np.testing.assert_allclose(new_state.gaussians.opacity, np.where(prob > 0.5, prob, 0.0), atol=1e-6)
+    seen = np.asarray(state.map.seen_at) > 0
+    np.testing.assert_allclose(new_state.gaussians.opacity, np.where(seen & (prob > 0.5), prob, 0.0), atol=1e-6)
     assert float(new_state.loss) == 0.0
+
+
+def test_seen_proxies_are_those_inside_a_frustum_within_range():
+    _, state, _, _, proxies = setup()
+    # brute force in float64: camera at (-6, 0, 5) looking along +x (camera z), image 12 x 16, 60 deg vertical
+    rel = np.asarray(proxies, np.float64) - np.array([-6.0, 0.0, 5.0])
+    z = rel[:, 0]
+    f = 6.0 / np.tan(np.radians(30.0))
+    u = f * (-rel[:, 1]) / np.maximum(z, 1e-9) + 8.0  # camera x = -world y
+    v = f * (-rel[:, 2]) / np.maximum(z, 1e-9) + 6.0  # camera y = -world z
+    want = (z > 1e-6) & (u >= 0) & (u < 16) & (v >= 0) & (v < 12) & (z < 30.0)
+    margin = (np.abs(u - np.round(u)) < 1e-3) | (np.abs(v - np.round(v)) < 1e-3)  # pixel-edge ties
+    got = np.asarray(state.map.seen_at) > 0
+    assert want.sum() > 20 and np.array_equal(got[~margin], want[~margin])
+
+
+def test_occupancy_budget_refreshes_due_proxies_round_robin():
+    """With a budget of M proxies per step, repeated refreshes (no new view) reach the full refresh, M new
+    proxies at a time, and proxies never seen are never Gaussians."""
+    cfg, state, backend, _, proxies = setup()
+    full = jax.jit(lambda st: make_plan_step(dataclasses.replace(cfg, online_train=None))(st, jax.random.PRNGKey(0))[0])
+    want = np.asarray(full(state).gaussians.opacity)
+    seen = np.asarray(state.map.seen_at) > 0
+    m = 40
+    part = dataclasses.replace(cfg, online_train=None, occupancy_budget=m)
+    from magijax.planner import refresh_occupancy
+    step = jax.jit(lambda st: refresh_occupancy(part, st, jax.random.PRNGKey(0)))
+    st = state
+    done = np.zeros(len(seen), bool)
+    for i in range(-(-int(seen.sum()) // m)):
+        st = step(st)
+        q = np.asarray(st.map.queried_at) > 0
+        assert q.sum() == min(m * (i + 1), seen.sum()) and not (q & ~seen).any()  # only seen proxies, M more each time
+        op = np.asarray(st.gaussians.opacity)
+        np.testing.assert_allclose(op[q], want[q], atol=1e-6)
+        assert (op[~q] == 0).all()
+        done = q
+    assert done.sum() == seen.sum()
+    np.testing.assert_allclose(np.asarray(st.gaussians.opacity), want, atol=1e-6)
+    assert step._cache_size() == 1

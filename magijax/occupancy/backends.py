@@ -93,6 +93,21 @@ class OccupancyBackend:
             raise ValueError(f"oracle params hold {prob.shape} probabilities for {n} proxies")
         return prob
 
+    def query_rows(self, params, map_state: MapState, proxies, rows) -> jax.Array:
+        """`query` for the proxies ``proxies[rows]`` only (``rows: [M]`` int); the same values, computed for
+        M points (the learned model's cost is linear in M)."""
+        proxies = jnp.asarray(proxies, jnp.float32)
+        n = map_state.n_proxies
+        if proxies.shape != (n, 3):
+            raise ValueError(f"the {self.name} backend answers for the map's {n} proxies ([{n}, 3]); got "
+                             f"{proxies.shape}")
+        rows = jnp.asarray(rows, jnp.int32)
+        if self.name == "learned":
+            return jax.nn.sigmoid(self.logits(params, map_state, proxies[rows], proxy_evidence(map_state)[rows]))
+        if self.name == "carving":
+            return carving_probability(map_state.n_free[rows], map_state.n_surface[rows], self.rule)
+        return self.query(params, map_state, proxies)[rows]
+
 
 def oracle_params(scene, proxies, seed: int = 0) -> dict:
     """``{"prob": [N]}`` float32 true occupancy of ``proxies: [N, 3]`` from ``scene``'s true mesh (host)."""

@@ -48,6 +48,11 @@ class MapState:
       point_count: int32, valid points offered so far (may exceed C).
       cameras: ``[K, 3]`` past camera centres (ring).  camera_count: int32 views so far.
       n_free, n_surface: ``[N]`` int32 carving counts of the proxies.
+      seen_at: ``[N]`` int32, the view count just after the last view whose frustum (within the sensor range)
+        held the proxy, occluded or not; 0 = never seen. Never-seen proxies have no occupancy (the authors'
+        code keeps them at exactly 0.5, so they never become Gaussians).
+      queried_at: ``[N]`` int32, the view count when the proxy's occupancy was last computed (0 = never);
+        `planner.refresh_occupancy` with an occupancy budget refreshes the proxies seen since first.
       centre: ``[3]`` and radius ``[]``: the scene-box frame of the occupancy model (`features.frame_from_box`).
       points_per_view: static pixels drawn per view.  seed: static seed of the default keys.
     """
@@ -60,6 +65,8 @@ class MapState:
     n_surface: jax.Array
     centre: jax.Array
     radius: jax.Array
+    seen_at: jax.Array
+    queried_at: jax.Array
     points_per_view: int = struct.field(pytree_node=False, default=512)
     seed: int = struct.field(pytree_node=False, default=0)
 
@@ -101,11 +108,14 @@ def init_map(capacity: int, history: int, n_proxies: int, scene_box, points_per_
     return MapState(points=jnp.zeros((int(capacity), 3), jnp.float32), point_count=jnp.int32(0),
                     cameras=jnp.zeros((int(history), 3), jnp.float32), camera_count=jnp.int32(0),
                     n_free=jnp.zeros((int(n_proxies),), jnp.int32), n_surface=jnp.zeros((int(n_proxies),), jnp.int32),
-                    centre=centre, radius=radius, points_per_view=int(points_per_view), seed=int(seed))
+                    centre=centre, radius=radius, seen_at=jnp.zeros((int(n_proxies),), jnp.int32),
+                    queried_at=jnp.zeros((int(n_proxies),), jnp.int32), points_per_view=int(points_per_view),
+                    seed=int(seed))
 
 
-def carve(cam: Camera, c2w, depth, proxies, tolerance, max_range=None) -> tuple[jax.Array, jax.Array]:
+def carve(cam: Camera, c2w, depth, proxies, tolerance, max_range=None, return_seen: bool = False):
     """Carving evidence of one view: (free ``[N]`` bool, surface ``[N]`` bool); see the module docstring.
+    With ``return_seen`` also ``seen [N]`` bool: inside the frustum (and nearer than ``max_range`` if given).
 
     Args:
       c2w: ``[4, 4]``; depth: ``[H, W]`` z-depth, 0 = no hit; proxies: ``[N, 3]`` world; tolerance: metres;
@@ -122,6 +132,9 @@ def carve(cam: Camera, c2w, depth, proxies, tolerance, max_range=None) -> tuple[
     if max_range is not None:
         free |= inside & ~hit & (z < max_range)
     surface = inside & hit & (jnp.abs(z - d) <= tolerance)
+    if return_seen:
+        seen = inside if max_range is None else inside & (z < max_range)
+        return free, surface, seen
     return free, surface
 
 
@@ -155,13 +168,15 @@ def update_map(state: MapState, cam: Camera, c2w, depth, proxies, tolerance, max
     points = state.points.at[slot].set(new_pts, mode="drop")
     k_hist = state.cameras.shape[0]
     cameras = state.cameras.at[state.camera_count % k_hist].set(c2w[:3, 3])
-    n_free, n_surface = state.n_free, state.n_surface
+    n_free, n_surface, seen_at = state.n_free, state.n_surface, state.seen_at
     if state.n_proxies:
-        free, surface = carve(cam, c2w, depth, proxies, tolerance, max_range)
+        free, surface, seen = carve(cam, c2w, depth, proxies, tolerance, max_range, return_seen=True)
         n_free = n_free + free.astype(jnp.int32)
         n_surface = n_surface + surface.astype(jnp.int32)
+        seen_at = jnp.where(seen, state.camera_count + 1, seen_at)
     return state.replace(points=points, point_count=state.point_count + jnp.sum(new_valid, dtype=jnp.int32),
-                         cameras=cameras, camera_count=state.camera_count + 1, n_free=n_free, n_surface=n_surface)
+                         cameras=cameras, camera_count=state.camera_count + 1, n_free=n_free, n_surface=n_surface,
+                         seen_at=seen_at)
 
 
 CARVING_RULES = ("surface_wins", "free_wins")
