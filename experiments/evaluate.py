@@ -7,10 +7,10 @@
 Each episode writes OUT/<scene>/<policy>_start<k>.json (its metrics.json) as soon as it ends; a rerun skips
 episodes already written, so an interrupted evaluation loses at most the episode in flight. Episodes run in
 the order start, scene, policy, so the first start of every scene is done first. ``--workers N`` runs N
-processes, each pinned to one CPU core with single-threaded XLA (on this 2-core machine two pinned workers
-finish about 1.8x more episodes per hour than one process using both cores); each worker's wall times are
-then single-core times. At the end (and with --table-only) it prints Markdown tables of means per policy
-and per scene, and the wall time per 100-step episode.
+processes taking episodes from one queue, each pinned to one CPU core with single-threaded XLA (on this
+2-core machine two pinned workers finish about 1.8x more episodes per hour than one process using both
+cores); each worker's wall times are then single-core times. At the end (and with --table-only) it prints
+Markdown tables of means per policy and per scene, and the wall time per 100-step episode.
 """
 
 from __future__ import annotations
@@ -36,13 +36,14 @@ def run(args) -> None:
     out = Path(args.out)
     todo = [(s, p, k) for k in args.starts for s in args.scenes for p in args.policies
             if not (out / s / f"{p}_start{k}.json").is_file()]
-    if args.shard is not None:
-        todo = todo[args.shard::args.workers]
     tag = "" if args.shard is None else f"worker {args.shard}: "
     print(f"{tag}{len(todo)} episodes to run ({args.preset} preset, {args.steps} steps), results in {out}/",
           flush=True)
     scenes = {}
     for i, (s, p, k) in enumerate(todo):
+        if args.shard is not None and ((out / s / f"{p}_start{k}.json").is_file()
+                                       or not claim(out / s / f"{p}_start{k}.claim")):
+            continue  # another worker has done it or has it
         scene = scenes.setdefault(s, load_scene(s))
         t = time.perf_counter()
         overrides = {k_: v for k_, v in (("n_beams", args.nb), ("horizon", args.nd), ("replan_every", args.nf),
@@ -56,12 +57,27 @@ def run(args) -> None:
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps(m))
         tmp.replace(path)  # atomic: a killed run never leaves a half-written result
+        path.with_suffix(".claim").unlink(missing_ok=True)
         print(f"{tag}[{i + 1}/{len(todo)}] {s:22s} {p:9s} start {k}: AUC {ep.auc:.3f} final {ep.final_coverage:.3f} "
               f"refused {ep.refusals:3d}  {time.perf_counter() - t:6.1f} s", flush=True)
 
 
+def claim(path: Path) -> bool:
+    """Atomically claim one episode for this worker (workers take episodes from one shared queue)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+    except FileExistsError:
+        return False
+    os.write(fd, str(os.getpid()).encode())
+    os.close(fd)
+    return True
+
+
 def run_workers(args) -> None:
-    """Run ``args.workers`` pinned single-threaded copies of this script on disjoint shards and wait."""
+    """Run ``args.workers`` pinned single-threaded copies of this script on one episode queue and wait."""
+    for stale in Path(args.out).glob("*/*.claim"):  # claims of an interrupted run
+        stale.unlink()
     cores = sorted(os.sched_getaffinity(0))
     env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false"
                                       " intra_op_parallelism_threads=1").strip())

@@ -380,7 +380,31 @@ def segment_blocked(points, occupied, p0, p1, radius) -> jax.Array:
     return (r > 0) & jnp.any(occupied & (t > 0) & (dist2 < r * r))
 
 
-def legal_moves(space: ActionSpace, state, g, safety_radius) -> tuple[Any, jax.Array]:
+def known_refused(p0, p1, refused) -> jax.Array:
+    """``[...]`` bool: the straight move ``p0 -> p1`` (``[..., 3]`` each) is one the simulator refused before,
+    in either direction (a refused segment meets the true mesh both ways).
+
+    ``refused: [M, 2, 3]`` the (start, end) positions of refused moves, metres; NaN rows are empty slots.
+    Endpoints match within 1e-3 of the refused move's length (refused moves have length > 0:
+    `sensor.segment_hits_mesh` never blocks a rotation in place).
+    """
+    b0, b1 = refused[:, 0], refused[:, 1]
+    eps = 1e-3 * jnp.linalg.norm(b1 - b0, axis=-1)  # [M]; NaN for empty slots, so they never match
+
+    def close(a, b):
+        return jnp.max(jnp.abs(a[..., None, :] - b), axis=-1) <= eps
+
+    p0, p1 = jnp.asarray(p0, jnp.float32), jnp.asarray(p1, jnp.float32)
+    same = (close(p0, b0) & close(p1, b1)) | (close(p0, b1) & close(p1, b0))
+    return jnp.any(same, axis=-1)
+
+
+def empty_refused(capacity: int) -> np.ndarray:
+    """An empty ``[capacity, 2, 3]`` refused-move memory (NaN rows) for `known_refused`."""
+    return np.full((int(capacity), 2, 3), np.nan, np.float32)
+
+
+def legal_moves(space: ActionSpace, state, g, safety_radius, refused=None) -> tuple[Any, jax.Array]:
     """All successors of one pose and their validity for the planner.
 
     Args:
@@ -388,13 +412,17 @@ def legal_moves(space: ActionSpace, state, g, safety_radius) -> tuple[Any, jax.A
       state: one pose of ``space``.
       g: `Gaussians` (only ``means: [N, 3]`` and ``opacity: [N]`` are read).
       safety_radius: metres; 0 disables the collision test.
+      refused: optional ``[M, 2, 3]`` moves the simulator refused before (`known_refused`); they are invalid.
 
-    Returns: (successor states with leading ``[A]``, valid ``[A]`` bool): inside the camera box and not
-    blocked by an imagined-occupied Gaussian (opacity > 0.5) along the move (`segment_blocked`).
+    Returns: (successor states with leading ``[A]``, valid ``[A]`` bool): inside the camera box, not
+    blocked by an imagined-occupied Gaussian (opacity > 0.5) along the move (`segment_blocked`) and not a
+    known refused move.
     """
     nxt, ok = space.successors(state)
     p0 = space.position(state)
     p1 = space.position(nxt)  # [A, 3]
     occupied = g.opacity > OCCUPIED_OPACITY
     blocked = jax.vmap(lambda q: segment_blocked(g.means, occupied, p0, q, safety_radius))(p1)
+    if refused is not None:
+        blocked = blocked | known_refused(p0, p1, jnp.asarray(refused, jnp.float32))
     return nxt, ok & ~blocked

@@ -33,9 +33,9 @@ import numpy as np
 import optax
 from flax import struct
 
-from .actions import scene_action_space
+from .actions import empty_refused, known_refused, scene_action_space
 from .camera import Camera
-from .gain import mark_observed
+from .gain import mark_observed, visibility
 from .gaussians import Gaussians, radii_from_knn, sample_proxies
 from .metrics import CoverageTracker, auc as auc_of
 from .occupancy.backends import load_backend
@@ -48,6 +48,7 @@ from .splat import DEFAULT_MODE, render
 from .sensor import DEFAULT_MAX_RANGE_FRACTION, backproject, capture_depth, segment_hits_mesh
 
 OCCUPANCY_BACKENDS = ("learned", "carving", "oracle")
+REFUSED_MEMORY = 256  # refused moves remembered per episode (a ring)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,6 +71,11 @@ class ExploreConfig:
         occupancy only; 0 disables online training).  online_samples: labelled proxies per online step.
       occupancy_budget: proxies whose occupancy is recomputed per step (None: all; see
         `planner.refresh_occupancy`).
+      fade_seen_through: after each real view, multiply every Gaussian's novelty by ``1 - visibility``
+        (`gain.visibility`: the share of its footprint the imagined view let through). Without it the
+        Gaussians behind a semi-transparent imagined surface keep feeding the gain of the same poses
+        although they can never be marked (they sit behind the median depth), and the agent can loop
+        between two poses (docs/exploration.md).
     """
 
     plan_height: int = 64
@@ -91,6 +97,7 @@ class ExploreConfig:
     online_lr: float = 1e-4
     online_samples: int = 512
     occupancy_budget: int | None = None
+    fade_seen_through: bool = True
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -189,8 +196,8 @@ def _build(scene: Scene, cfg: ExploreConfig, policy: str, seed: int):
     plan_cfg = dataclasses.replace(plan_cfg, occupancy=backend, online_train=online,
                                    occupancy_budget=cfg.occupancy_budget)
 
-    def plan_state(agent: Agent, first_ok) -> PlanState:
-        return PlanState.create(plan_cfg, agent.gaussians, agent.pose, first_ok=first_ok, map=agent.map,
+    def plan_state(agent: Agent, refused) -> PlanState:
+        return PlanState.create(plan_cfg, agent.gaussians, agent.pose, refused=refused, map=agent.map,
                                 params=agent.params, opt_state=agent.opt_state)
 
     def absorb(agent: Agent, st: PlanState) -> Agent:
@@ -206,20 +213,25 @@ def _build(scene: Scene, cfg: ExploreConfig, policy: str, seed: int):
         rendered = render(g, cam_plan, c2w, mode=cfg.mode or DEFAULT_MODE)
         nov = mark_observed(g, cam_plan, c2w, rendered.depth, tolerance)
         nov = mark_observed(g.replace(novelty=nov), cam_plan, c2w, depth, tolerance)
+        if cfg.fade_seen_through:
+            # what the view looked through fades: novelty *= 1 - visibility (see ExploreConfig)
+            nov = nov * (1.0 - visibility(g, cam_plan, c2w, mode=cfg.mode or DEFAULT_MODE))
         return agent.replace(map=m, gaussians=g.replace(novelty=nov))
 
     plan_step = make_plan_step(plan_cfg)
 
     @jax.jit
-    def plan(agent: Agent, first_ok, key):
-        st, p = plan_step(plan_state(agent, first_ok), key)
+    def plan(agent: Agent, refused, key):
+        st, p = plan_step(plan_state(agent, refused), key)
         return absorb(agent, st), p
 
     @jax.jit
-    def act(agent: Agent, first_ok, key):
+    def act(agent: Agent, refused, key):
         k_occ, k_act = jax.random.split(key)
-        agent = absorb(agent, refresh_occupancy(plan_cfg, plan_state(agent, first_ok), k_occ))
+        agent = absorb(agent, refresh_occupancy(plan_cfg, plan_state(agent, refused), k_occ))
         g = agent.gaussians
+        nxt, _ = space.successors(agent.pose)
+        first_ok = ~known_refused(space.position(agent.pose), space.position(nxt), refused)
         if policy == "random":
             a = random_action(space, agent.pose, g, safety, k_act, first_ok)
         else:
@@ -295,7 +307,7 @@ def explore(scene: Scene | str, policy: str = "magician", steps: int = 100, seed
     plan_s = np.zeros(steps + 1)
     points, frames = [], []
     queue: list[tuple[int, float]] = []  # planned (action, gain) still to execute
-    first_ok = np.ones(space.n_actions, bool)  # moves not refused at the current pose
+    refused_mem = empty_refused(REFUSED_MEMORY)  # moves the simulator refused (a ring), never tried again
     compile_s = 0.0
     bar = None
     if progress:
@@ -324,13 +336,13 @@ def explore(scene: Scene | str, policy: str = "magician", steps: int = 100, seed
         t_dec = time.perf_counter()
         if policy in ("magician", "greedy"):
             if not queue:
-                agent, p = plan_fn(agent, jnp.asarray(first_ok), k_act)
+                agent, p = plan_fn(agent, jnp.asarray(refused_mem), k_act)
                 n = int(p.n_steps)
                 acts, gs = np.asarray(p.actions), np.asarray(p.gains)
                 queue = [(int(acts[i]), float(gs[i])) for i in range(min(n, b["n_f"]))]
             action, gain = queue.pop(0) if queue else (NO_ACTION, 0.0)
         else:
-            agent, a = act_fn(agent, jnp.asarray(first_ok), k_act)
+            agent, a = act_fn(agent, jnp.asarray(refused_mem), k_act)
             action, gain = int(a), 0.0
         jax.block_until_ready(agent)
         plan_s[t] = time.perf_counter() - t_dec
@@ -342,11 +354,10 @@ def explore(scene: Scene | str, policy: str = "magician", steps: int = 100, seed
             p0, p1 = np.asarray(space.position(agent.pose)), np.asarray(space.position(nxt))
             if bool(ok) and not segment_hits_mesh(scene, p0, p1, b["margin"]):
                 agent = agent.replace(pose=nxt)
-                first_ok[:] = True
             else:
-                # the agent bumped: it stays, remembers the move as impossible from here, and replans
+                # the agent bumped: it stays, remembers the move (both ways) as impossible, and replans
                 refused[t] = True
-                first_ok[action] = False
+                refused_mem[int(refused.sum() - 1) % REFUSED_MEMORY] = (p0, p1)
                 queue = []
         step_s[t] = time.perf_counter() - t0
         if bar is not None:

@@ -1,7 +1,8 @@
 """Depth-weighted coverage gain and the novelty update (DESIGN.md, "Gain and novelty").
 
 The same `render` of a candidate view gives its gain (`coverage_gain`) and, once the view is chosen, the
-Gaussians it observes (`mark_observed`).
+Gaussians it observes (`mark_observed`). `visibility` (each Gaussian's share of its footprint that reaches
+the camera) lets the closed loop fade the novelty of Gaussians a real view looked through (explore.py).
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ import jax
 import jax.numpy as jnp
 
 from .camera import Camera, project, world_to_camera
-from .splat import NEAR, Render
+from .splat import DEFAULT_MODE, NEAR, S_MIN, Render, render
 
 
 def coverage_gain(r: Render, d_th) -> jax.Array:
@@ -56,3 +57,31 @@ def mark_observed(g, cam: Camera, c2w, depth, tolerance, *, near: float = NEAR) 
     d = depth[jnp.clip(row, 0, h - 1), jnp.clip(col, 0, w - 1)]
     seen = inside & (d > 0) & (z <= d + jnp.asarray(tolerance, jnp.float32))
     return jnp.where(seen, 0.0, jnp.asarray(g.novelty, jnp.float32))
+
+
+def visibility(g, cam: Camera, c2w, *, mode: str = DEFAULT_MODE, near: float = NEAR) -> jax.Array:
+    """``[N]`` in [0, 1]: the share of each Gaussian's footprint that reaches the camera at ``c2w [4, 4]``.
+
+    ``vis_i = sum_p T_i(p) alpha_i(p) / sum_p alpha_i(p)`` over the image's pixels, where the numerator is
+    ``d/d n_i sum_p novelty(p)`` (one `render` and its VJP; the render's own transmittance) and the
+    denominator is the unoccluded footprint mass, computed separably, ``o_i sum_j g(j + 0.5 - u_i) sum_k
+    g(k + 0.5 - v_i)`` with ``g(d) = exp(-d^2 / (2 s_i^2))`` (the 0.99 clamp and the 1/255 cut are ignored,
+    so ``vis`` errs a few percent low). A Gaussian alone in view has ``vis`` about 1, one behind an opaque
+    layer about 0, one behind a layer of opacity o about 1 - o. 0 behind the camera or with opacity 0.
+    """
+    c2w = jnp.asarray(c2w, jnp.float32)
+    nov0 = jnp.zeros_like(jnp.asarray(g.novelty, jnp.float32))
+    _, pull = jax.vjp(lambda n: jnp.sum(render(g.replace(novelty=n), cam, c2w, mode=mode, near=near).novelty),
+                      nov0)
+    (seen_mass,) = pull(jnp.float32(1.0))
+    uv, z = project(cam, world_to_camera(c2w, g.means))
+    in_front = z > near
+    s = jnp.maximum(cam.fx * jnp.maximum(jnp.asarray(g.radii, jnp.float32), 0.0)
+                    / jnp.where(in_front, z, 1.0), S_MIN)
+    cols = jnp.arange(cam.width, dtype=jnp.float32) + 0.5
+    rows = jnp.arange(cam.height, dtype=jnp.float32) + 0.5
+    gx = jnp.sum(jnp.exp(-jnp.square(cols[None, :] - uv[:, 0:1]) / (2.0 * jnp.square(s[:, None]))), axis=1)
+    gy = jnp.sum(jnp.exp(-jnp.square(rows[None, :] - uv[:, 1:2]) / (2.0 * jnp.square(s[:, None]))), axis=1)
+    mass = jnp.clip(jnp.asarray(g.opacity, jnp.float32), 0.0, 1.0) * gx * gy
+    vis = jnp.where(in_front & (mass > 1e-6), seen_mass / jnp.maximum(mass, 1e-6), 0.0)
+    return jnp.clip(vis, 0.0, 1.0)

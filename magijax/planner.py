@@ -168,7 +168,7 @@ def _first_true(mask: jax.Array) -> jax.Array:
 
 def _search(g, cam: Camera, start, space: ActionSpace, n_beams, horizon, d_th, tolerance, safety_radius,
             *, max_beams: int, max_horizon: int, mode: str | None, render_batch: int | None,
-            render_options: tuple = (), view_cache: bool = True, first_ok=None) -> Plan:
+            render_options: tuple = (), view_cache: bool = True, first_ok=None, refused=None) -> Plan:
     n_actions = space.n_actions
     n_out, t_out = max_beams, max_horizon
     # At least two beam slots and two scan steps inside (the extra ones stay dead / masked): a beam axis
@@ -297,7 +297,7 @@ def _search(g, cam: Camera, start, space: ActionSpace, n_beams, horizon, d_th, t
 
     def step(carry, t):
         beams, _ = carry
-        nxt, ok = jax.vmap(lambda s: legal_moves(space, s, g, safety_radius))(beams.pose)  # [B, A]
+        nxt, ok = jax.vmap(lambda s: legal_moves(space, s, g, safety_radius, refused))(beams.pose)  # [B, A]
         valid = ok & (beams.value > -jnp.inf)[:, None]
         if first_ok is not None:  # moves from the start pose known to be impossible (e.g. refused before)
             valid = valid & ((t > 0) | first_ok[None, :])
@@ -501,6 +501,8 @@ class PlanState:
       n_beams, horizon: int32 scalars in ``[1, max_beams]`` / ``[1, max_horizon]``.
       first_ok: ``[A]`` bool, moves allowed from the current pose (False for moves the simulator refused
         there); all True by default.
+      refused: ``[M, 2, 3]`` (start, end) positions of moves the simulator refused before (NaN rows empty;
+        `actions.known_refused`): invalid at every step of the search, in both directions. None: none.
       map: `occupancy.MapState` (with ``config.occupancy``), else None.
       params, opt_state: occupancy parameters and optimizer state (learned backend / online training).
       loss: float32, the last online training loss (0 without training).
@@ -511,6 +513,7 @@ class PlanState:
     n_beams: jax.Array
     horizon: jax.Array
     first_ok: jax.Array = None
+    refused: jax.Array = None
     map: Any = None
     params: Any = None
     opt_state: Any = None
@@ -518,7 +521,7 @@ class PlanState:
 
     @classmethod
     def create(cls, config: PlannerConfig, gaussians, pose, n_beams=None, horizon=None, *, first_ok=None,
-               map=None, params=None, opt_state=None) -> "PlanState":
+               refused=None, map=None, params=None, opt_state=None) -> "PlanState":
         nb = config.max_beams if n_beams is None else n_beams
         nh = config.max_horizon if horizon is None else horizon
         for v, hi, what in ((nb, config.max_beams, "n_beams"), (nh, config.max_horizon, "horizon")):
@@ -534,8 +537,12 @@ class PlanState:
         ok = jnp.ones((n_act,), bool) if first_ok is None else jnp.asarray(first_ok, bool)
         if ok.shape != (n_act,):
             raise ValueError(f"first_ok must have shape [{n_act}], got {ok.shape}")
+        if refused is not None:
+            refused = jnp.asarray(refused, jnp.float32)
+            if refused.ndim != 3 or refused.shape[1:] != (2, 3):
+                raise ValueError(f"refused must have shape [M, 2, 3], got {refused.shape}")
         return cls(gaussians=gaussians, pose=pose, n_beams=jnp.asarray(nb, jnp.int32),
-                   horizon=jnp.asarray(nh, jnp.int32), first_ok=ok, map=map, params=params,
+                   horizon=jnp.asarray(nh, jnp.int32), first_ok=ok, refused=refused, map=map, params=params,
                    opt_state=opt_state, loss=jnp.float32(0.0))
 
 
@@ -603,7 +610,7 @@ def make_plan_step(config: PlannerConfig):
                        jnp.float32(config.d_th), jnp.float32(config.tolerance), jnp.float32(config.safety_radius),
                        max_beams=config.max_beams, max_horizon=config.max_horizon, mode=config.mode,
                        render_batch=config.render_batch, render_options=_options(config.render_options),
-                       view_cache=config.view_cache, first_ok=state.first_ok)
+                       view_cache=config.view_cache, first_ok=state.first_ok, refused=state.refused)
         return state, plan
 
     return plan_step

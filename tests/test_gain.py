@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from magijax.camera import Camera, look_at, project, world_to_camera
-from magijax.gain import coverage_gain, mark_observed
+from magijax.gain import coverage_gain, mark_observed, visibility
 from magijax.gaussians import Gaussians
 from magijax.splat import NEAR, Render, render
 
@@ -85,3 +85,58 @@ def test_mark_observed_rule():
                 expect[i] = 0.0
     np.testing.assert_allclose(out, expect.astype(np.float32))
     assert (expect == 0).sum() > 20 and (expect > 0).sum() > 20  # both outcomes are exercised
+
+
+def _brute_visibility(means, radii, opacity, cam, c2w):
+    """float64: per Gaussian, sum_p T_i(p) alpha_i(p) / sum_p alpha_i(p), with DESIGN's alpha (0.99 clamp,
+    1/255 cut) and front-to-back compositing by z."""
+    pc = np.asarray(world_to_camera(c2w, jnp.asarray(means)), np.float64)
+    z = pc[:, 2]
+    u = cam.fx * pc[:, 0] / z + cam.cx
+    v = cam.fy * pc[:, 1] / z + cam.cy
+    s = np.maximum(cam.fx * radii / z, 0.3)
+    jj, ii = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
+    d2 = (jj[None] - u[:, None, None]) ** 2 + (ii[None] - v[:, None, None]) ** 2
+    a = np.minimum(0.99, opacity[:, None, None] * np.exp(-d2 / (2 * s[:, None, None] ** 2)))
+    a = np.where(a >= 1 / 255, a, 0.0)
+    order = np.argsort(z)
+    t = np.ones((cam.height, cam.width))
+    seen = np.zeros(len(z))
+    for i in order:
+        seen[i] = np.sum(t * a[i])
+        t = t * (1 - a[i])
+    mass = np.sum(a, axis=(1, 2))
+    return np.where(mass > 0, seen / np.maximum(mass, 1e-300), 0.0)
+
+
+def test_visibility_against_brute_force():
+    """Random clutter and a front / back pair on one line of sight: within 0.04 of float64 compositing
+    (`fast`, whose depth bins reorder close Gaussians: mean error < 0.01, max 0.15); a Gaussian behind an opaque one of the same
+    screen size is about half visible (the front footprint is a Gaussian profile)."""
+    rng = np.random.default_rng(3)
+    n = 200  # random clutter at distinct depths in front of a camera at the origin looking along +y
+    means = np.stack([rng.uniform(-2, 2, n), rng.uniform(3, 9, n), rng.uniform(-1.5, 1.5, n)], -1)
+    radii, opacity = rng.uniform(0.2, 0.6, n), rng.uniform(0.1, 1.0, n)
+    g = Gaussians(means=jnp.asarray(means, jnp.float32), radii=jnp.asarray(radii, jnp.float32),
+                  opacity=jnp.asarray(opacity, jnp.float32), novelty=jnp.ones(n, jnp.float32))
+    c2w = look_at(jnp.zeros(3), jnp.array([0.0, 1.0, 0.0]))
+    want = _brute_visibility(means, radii, opacity, CAM, c2w)
+    assert want.min() < 0.2 and want.max() > 0.95  # some hidden, some in plain view
+    for mode in ("exact", "fast"):
+        vis = np.asarray(jax.jit(lambda g, c: visibility(g, CAM, c, mode=mode))(g, c2w))
+        if mode == "exact":
+            np.testing.assert_allclose(vis, want, atol=0.04)
+        else:  # depth bins may reorder close Gaussians: a few differ more, the mean error stays small
+            np.testing.assert_allclose(vis, want, atol=0.15)
+            assert np.abs(vis - want).mean() < 0.01
+    # two Gaussians on one line of sight: the back one behind an opacity-0.99 front one
+    cam = Camera.from_fov(24, 40, 60.0)
+    c2w = look_at(jnp.array([0.0, 0.0, 0.0]), jnp.array([0.0, 1.0, 0.0]))
+    m2 = np.array([[0.0, 5.0, 0.0], [0.0, 8.0, 0.0], [2.0, 6.0, 0.5]])
+    r2 = np.array([0.6, 0.96, 0.3])
+    for o in (0.3, 0.99):
+        op = np.array([o, 0.8, 0.6])
+        g2 = Gaussians.from_proxies(m2.astype(np.float32), op.astype(np.float32), radii=r2.astype(np.float32))
+        g2 = g2.replace(opacity=jnp.asarray(op, jnp.float32))
+        vis = np.asarray(visibility(g2, cam, c2w, mode="exact"))
+        np.testing.assert_allclose(vis, _brute_visibility(m2, r2, op, cam, c2w), atol=0.04)

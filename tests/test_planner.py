@@ -318,3 +318,49 @@ def test_user_errors_raise_value_error():
     config = PlannerConfig(cam=CAM, space=SPACE, d_th=D_TH, tolerance=TOL, max_beams=2, max_horizon=2)
     with pytest.raises(ValueError, match="horizon"):
         PlanState.create(config, G, st, horizon=3)
+
+
+def test_refused_moves_are_invalid_at_every_step_in_both_directions():
+    """With the moves the simulator refused, the search equals exhaustive search over the sequences that
+    avoid them (n_beams = A = 10, horizon 2), a refused segment counting in either direction."""
+    seqs, values, gains, valid, poses = brute_force(2)
+    best = int(np.argmax(values))
+    p_start = np.asarray(SPACE.position(SPACE.state(START)))
+    pos = np.asarray(SPACE.position(DronePose(index=jnp.asarray(poses))))  # [S, 2, 3]
+    path = np.concatenate([np.broadcast_to(p_start, (len(seqs), 1, 3)), pos], 1)  # [S, 3, 3]
+    moves = [k for k in range(2) if np.linalg.norm(path[best, k + 1] - path[best, k]) > 0]
+    assert moves, "the best sequence should translate at least once"
+    k = moves[-1]
+    seg = np.stack([path[best, k + 1], path[best, k]])  # reversed on purpose
+    refused = np.full((4, 2, 3), np.nan, np.float32)
+    refused[1] = seg
+
+    def uses(i):
+        for j in range(2):
+            a, b = path[i, j], path[i, j + 1]
+            if (np.allclose(a, seg[0]) and np.allclose(b, seg[1])) or (np.allclose(a, seg[1]) and np.allclose(b, seg[0])):
+                return True
+        return False
+
+    allowed = np.array([not uses(i) for i in range(len(seqs))])
+    want = np.where(allowed, values, -np.inf)
+    i_want = int(np.argmax(want))
+    config = PlannerConfig(cam=CAM, space=SPACE, d_th=D_TH, tolerance=TOL, safety_radius=SAFETY,
+                           max_beams=10, max_horizon=2, render_options=tuple(RENDER.items()))
+    plan = jax.jit(make_plan_step(config))(PlanState.create(config, G, SPACE.state(START), refused=refused),
+                                           jax.random.key(0))[1]
+    assert i_want != best
+    np.testing.assert_array_equal(np.asarray(plan.actions), seqs[i_want])
+    np.testing.assert_allclose(float(plan.value), want[i_want], rtol=1e-4)
+
+
+def test_known_refused_matches_either_direction_only():
+    from magijax.actions import empty_refused, known_refused
+
+    mem = empty_refused(3)
+    mem[0] = [[0.0, 0.0, 1.0], [2.0, 0.0, 1.0]]
+    p0 = np.array([[0.0, 0.0, 1.0], [2.0, 0.0, 1.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0]], np.float32)
+    p1 = np.array([[2.0, 0.0, 1.0], [0.0, 0.0, 1.0], [0.0, 2.0, 1.0], [2.001, 0.0, 1.0]], np.float32)
+    got = np.asarray(known_refused(jnp.asarray(p0), jnp.asarray(p1), jnp.asarray(mem)))
+    np.testing.assert_array_equal(got, [True, True, False, True])  # 1e-3 m is within 1e-3 of the 2 m move
+    assert not np.asarray(known_refused(jnp.asarray(p0), jnp.asarray(p1), jnp.asarray(empty_refused(2)))).any()
