@@ -54,10 +54,15 @@ def proxy_neighbours(proxies: np.ndarray, k: int = FRONTIER_NEIGHBOURS) -> np.nd
 
 
 def frontier_mask(n_free, n_surface, neighbours) -> jax.Array:
-    """``[N]`` bool: observed free (carved, never seen as surface) with at least one unknown neighbour."""
+    """``[N]`` bool: observed free (carved, never seen as surface) with at least one unknown neighbour and
+    no observed-surface neighbour. The last condition drops the pseudo-frontiers in front of every observed
+    surface: the proxy layer on a surface is thin, so free proxies there touch unknown proxies hidden
+    *behind* it (occluded, not unexplored), and without it the nearest frontier was almost always the
+    surface the agent was already looking at."""
     free = (n_free > 0) & (n_surface == 0)
     unknown = (n_free == 0) & (n_surface == 0)
-    return free & jnp.any(unknown[neighbours], axis=-1)
+    surface = n_surface > 0
+    return free & jnp.any(unknown[neighbours], axis=-1) & ~jnp.any(surface[neighbours], axis=-1)
 
 
 def frontier_action(space, pose, g, safety_radius, proxies, n_free, n_surface, neighbours, target, abandoned,

@@ -109,3 +109,15 @@ def test_random_action_draws_only_allowed_valid_moves():
     allowed = jnp.ones(10, bool).at[6].set(False)
     drawn = {int(random_action(space, pose, g, 0.0, k, allowed)) for k in jax.random.split(jax.random.PRNGKey(0), 200)}
     assert drawn == {0, 7, 8, 9}  # +x, -elev, +azim, -azim
+
+
+def test_frontier_mask_skips_free_proxies_touching_an_observed_surface():
+    from magijax.policies import frontier_mask
+
+    # 6 proxies on a line, neighbours = the adjacent ones: free free free surface unknown | free unknown
+    n_free = jnp.array([1, 1, 1, 0, 0, 1, 0])
+    n_surface = jnp.array([0, 0, 0, 2, 0, 0, 0])
+    nb = jnp.array([[1, 1], [0, 2], [1, 3], [2, 4], [3, 3], [6, 6], [5, 5]])
+    got = np.asarray(frontier_mask(n_free, n_surface, nb))
+    # 2 touches the surface 3 (a surface, not the unexplored); 5 touches unknown 6 only: a frontier
+    np.testing.assert_array_equal(got, [False, False, False, False, False, True, False])
