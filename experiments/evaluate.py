@@ -106,7 +106,7 @@ def table(args) -> str:
                 if f.is_file():
                     m = json.loads(f.read_text())
                     rows.setdefault(p, []).append((s, m["auc"], m["final_coverage"], m["wall_s"], m["steps"],
-                                                   m["refusals"]))
+                                                   m["refusals"], k))
     lines = ["| policy | episodes | AUC | final coverage | refused moves / episode | wall s / 100 steps |",
              "|---|---|---|---|---|---|"]
     for p in args.policies:
@@ -118,6 +118,19 @@ def table(args) -> str:
         ref = np.mean([x[5] for x in r])
         wall = np.mean([x[3] * 100.0 / x[4] for x in r])
         lines.append(f"| {p} | {len(r)} | {auc:.3f} | {fin:.3f} | {ref:.1f} | {wall:.0f} |")
+    if "magician" in rows:
+        # paired differences over the episodes both policies finished (same scene and start)
+        done = {(x[0], x[6]): x for x in rows["magician"]}
+        for p in args.policies:
+            if p == "magician" or p not in rows:
+                continue
+            pairs = [(done[(x[0], x[6])], x) for x in rows[p] if (x[0], x[6]) in done]
+            if pairs:
+                d_auc = 100 * np.mean([a[1] - b[1] for a, b in pairs])
+                d_fin = 100 * np.mean([a[2] - b[2] for a, b in pairs])
+                wins = sum(a[1] > b[1] for a, b in pairs)
+                lines.append(f"\nmagician - {p} over {len(pairs)} paired episodes: AUC {d_auc:+.1f} pp, final "
+                             f"coverage {d_fin:+.1f} pp; magician has the higher AUC in {wins} of {len(pairs)}")
     lines += ["", "Wall seconds per 100-step episode (mean over starts):", "",
               "| scene | " + " | ".join(args.policies) + " |", "|---|" + "---|" * len(args.policies)]
     for s in args.scenes:
