@@ -2,7 +2,7 @@
 
     python experiments/evaluate.py --out runs/eval [--scenes castle_60m,...] [--starts 0,1,2] [--steps 100]
                                    [--policies magician,greedy,random,frontier] [--preset cpu] [--nb 10 --nd 10]
-                                   [--workers 2]
+                                   [--workers 2] [--set plan_fade=true ...]
 
 Each episode writes OUT/<scene>/<policy>_start<k>.json (its metrics.json) as soon as it ends; a rerun skips
 episodes already written, so an interrupted evaluation loses at most the episode in flight. Episodes run in
@@ -48,6 +48,7 @@ def run(args) -> None:
         t = time.perf_counter()
         overrides = {k_: v for k_, v in (("n_beams", args.nb), ("horizon", args.nd), ("replan_every", args.nf),
                                          ("occupancy", args.occupancy)) if v is not None}
+        overrides.update(args.set)
         ep = explore(scene, p, steps=args.steps, seed=k, start=k, preset=args.preset, **overrides)
         path = out / s / f"{p}_start{k}.json"
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -163,6 +164,8 @@ def main():
     ap.add_argument("--nd", type=int, default=None)
     ap.add_argument("--nf", type=int, default=None)
     ap.add_argument("--occupancy", default=None)
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override an ExploreConfig field (JSON value), e.g. --set plan_fade=true")
     ap.add_argument("--table-only", action="store_true")
     ap.add_argument("--workers", type=int, default=1, help="parallel pinned single-threaded processes")
     ap.add_argument("--shard", type=int, default=None, help=argparse.SUPPRESS)
@@ -170,6 +173,16 @@ def main():
     args.scenes = [s for s in args.scenes.split(",") if s]
     args.policies = [p for p in args.policies.split(",") if p]
     args.starts = [int(k) for k in args.starts.split(",") if k]
+    sets = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep:
+            ap.error(f"--set needs FIELD=VALUE, got {item!r}")
+        try:
+            sets[key] = json.loads(value)
+        except json.JSONDecodeError:
+            sets[key] = value
+    args.set = sets
     if args.workers < 1:
         ap.error("--workers must be >= 1")
     if not args.table_only:

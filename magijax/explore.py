@@ -76,6 +76,7 @@ class ExploreConfig:
         Gaussians behind a semi-transparent imagined surface keep feeding the gain of the same poses
         although they can never be marked (they sit behind the median depth), and the agent can loop
         between two poses (docs/exploration.md).
+      plan_fade: the beam search applies the same fade to each beam's novelty (`PlannerConfig.fade`).
     """
 
     plan_height: int = 64
@@ -98,6 +99,7 @@ class ExploreConfig:
     online_samples: int = 512
     occupancy_budget: int | None = None
     fade_seen_through: bool = True
+    plan_fade: bool = False
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -183,7 +185,7 @@ def _build(scene: Scene, cfg: ExploreConfig, policy: str, seed: int):
     d_th = scene.scale / 2.0
     nb, nh, nf = (1, 1, 1) if policy == "greedy" else (cfg.n_beams, cfg.horizon, cfg.replan_every)
     plan_cfg = PlannerConfig(cam=cam_plan, space=space, d_th=d_th, tolerance=tolerance, safety_radius=safety,
-                             max_beams=nb, max_horizon=nh, mode=cfg.mode)
+                             max_beams=nb, max_horizon=nh, mode=cfg.mode, fade=cfg.plan_fade)
     neighbours = jnp.asarray(proxy_neighbours(proxies))
     proxies_j = jnp.asarray(proxies)
 

@@ -52,7 +52,7 @@ from flax import struct
 from .actions import ActionSpace, legal_moves
 from .camera import Camera
 from .gaussians import opacity_from_occupancy
-from .gain import coverage_gain, mark_observed
+from .gain import coverage_gain, mark_observed, visibility
 from .splat import render
 
 NO_ACTION = -1  # action / back-pointer record of a step that made no move
@@ -168,7 +168,8 @@ def _first_true(mask: jax.Array) -> jax.Array:
 
 def _search(g, cam: Camera, start, space: ActionSpace, n_beams, horizon, d_th, tolerance, safety_radius,
             *, max_beams: int, max_horizon: int, mode: str | None, render_batch: int | None,
-            render_options: tuple = (), view_cache: bool = True, first_ok=None, refused=None) -> Plan:
+            render_options: tuple = (), view_cache: bool = True, first_ok=None, refused=None,
+            fade: bool = False) -> Plan:
     n_actions = space.n_actions
     n_out, t_out = max_beams, max_horizon
     # At least two beam slots and two scan steps inside (the extra ones stay dead / masked): a beam axis
@@ -239,6 +240,9 @@ def _search(g, cam: Camera, start, space: ActionSpace, n_beams, horizon, d_th, t
         gain = jnp.where(value > -jnp.inf, gains[order], 0.0)
         mark = lambda nov, c, d: mark_observed(_with_novelty(g, nov), cam, c, d, tolerance)  # noqa: E731
         novelty = jax.vmap(mark)(beams.novelty[parent], new_c2w, depth_of(order))
+        if fade:  # also what the view looked through fades, as the closed loop does (`gain.visibility`)
+            kw = {"mode": mode} if mode is not None else {}
+            novelty = novelty * (1.0 - jax.vmap(lambda c: visibility(g, cam, c, **kw))(new_c2w))
         return BeamState(pose=pose, novelty=novelty, value=value), (parent, action, gain, pose, new_c2w)
 
     def expand_direct(carry, nxt, valid):
@@ -470,6 +474,9 @@ class PlannerConfig:
       online_train: an `occupancy.make_online_train_step(...)` function; when given (learned backend only),
         `plan_step` first takes one optimizer step of the model on the map's carving labels, so training,
         querying and searching are one compiled program.
+      fade: after `mark_observed`, each kept beam's novelty is also multiplied by ``1 - visibility`` of its
+        new view (`gain.visibility`), the update `explore` applies after real views; False (the default)
+        keeps DESIGN's beam semantics exactly.
       occupancy_budget: proxies whose occupancy is recomputed per step (None: all of them). With a budget
         the step recomputes the ``occupancy_budget`` proxies seen since their last query first (stalest
         first), then the stalest others; the rest keep their opacity. See `refresh_occupancy`.
@@ -486,6 +493,7 @@ class PlannerConfig:
     render_batch: int | None = None
     render_options: tuple = ()
     view_cache: bool = True
+    fade: bool = False
     occupancy: Any = None
     online_train: Any = None
     occupancy_budget: int | None = None
@@ -610,7 +618,8 @@ def make_plan_step(config: PlannerConfig):
                        jnp.float32(config.d_th), jnp.float32(config.tolerance), jnp.float32(config.safety_radius),
                        max_beams=config.max_beams, max_horizon=config.max_horizon, mode=config.mode,
                        render_batch=config.render_batch, render_options=_options(config.render_options),
-                       view_cache=config.view_cache, first_ok=state.first_ok, refused=state.refused)
+                       view_cache=config.view_cache, first_ok=state.first_ok, refused=state.refused,
+                       fade=config.fade)
         return state, plan
 
     return plan_step

@@ -11,7 +11,7 @@ from flax import struct
 
 from magijax.actions import ActionSpace, DronePose, drone_grid, legal_moves, wheeled
 from magijax.camera import Camera
-from magijax.gain import coverage_gain, mark_observed
+from magijax.gain import coverage_gain, mark_observed, visibility
 from magijax.gaussians import Gaussians
 from magijax.planner import (NO_ACTION, PlannerConfig, PlanState, _search_jit, _top_candidates, beam_search,
                              make_plan_step)
@@ -49,8 +49,8 @@ def search(g=G, start=START, space=SPACE, n_beams=1, horizon=1, safety=SAFETY, *
                        horizon, d_th=D_TH, tolerance=TOL, safety_radius=safety, render_options=RENDER, **kw)
 
 
-@jax.jit
-def _rollout(g, start_index, seqs, safety):
+@functools.partial(jax.jit, static_argnames="fade")
+def _rollout(g, start_index, seqs, safety, fade=False):
     """Brute force over every action sequence ``seqs [S, H]`` from the start: stepping, testing validity,
     rendering and marking observed one move at a time. Returns value ``[S]`` (-inf when any move is
     invalid), gains ``[S, H]``, move validity ``[S, H]`` and poses ``[S, H, 5]``."""
@@ -64,7 +64,10 @@ def _rollout(g, start_index, seqs, safety):
             r = render(gn, CAM, c2w, **RENDER)
             gain = coverage_gain(r, D_TH)
             value = jnp.where(valid[a], value + gain, -jnp.inf)
-            return (s1, mark_observed(gn, CAM, c2w, r.depth, TOL), value), (gain, valid[a], s1.index)
+            nov = mark_observed(gn, CAM, c2w, r.depth, TOL)
+            if fade:
+                nov = nov * (1.0 - visibility(g, CAM, c2w))
+            return (s1, nov, value), (gain, valid[a], s1.index)
         init = (DronePose(index=start_index), g.novelty, jnp.float32(0.0))
         (_, _, value), (gains, valid, poses) = jax.lax.scan(step, init, seq)
         return value, gains, valid, poses
@@ -72,10 +75,10 @@ def _rollout(g, start_index, seqs, safety):
 
 
 @functools.lru_cache(maxsize=None)
-def brute_force(horizon=3):
+def brute_force(horizon=3, fade=False):
     """All ``10^horizon`` sequences from START in G (computed once for the module)."""
     seqs = np.array(list(itertools.product(range(SPACE.n_actions), repeat=horizon)), np.int32)
-    out = _rollout(G, jnp.asarray(START, jnp.int32), jnp.asarray(seqs), jnp.float32(SAFETY))
+    out = _rollout(G, jnp.asarray(START, jnp.int32), jnp.asarray(seqs), jnp.float32(SAFETY), fade=fade)
     return (seqs,) + tuple(np.asarray(x) for x in out)
 
 
@@ -364,3 +367,17 @@ def test_known_refused_matches_either_direction_only():
     got = np.asarray(known_refused(jnp.asarray(p0), jnp.asarray(p1), jnp.asarray(mem)))
     np.testing.assert_array_equal(got, [True, True, False, True])  # 1e-3 m is within 1e-3 of the 2 m move
     assert not np.asarray(known_refused(jnp.asarray(p0), jnp.asarray(p1), jnp.asarray(empty_refused(2)))).any()
+
+
+def test_fade_option_equals_exhaustive_search_with_the_same_update():
+    """PlannerConfig(fade=True): beams also fade novelty by visibility; n_beams = A, horizon 2 still equals
+    exhaustive search over all 10^2 sequences with that update (render_options as in the brute force)."""
+    seqs, values, gains, valid, poses = brute_force(2, fade=True)
+    config = PlannerConfig(cam=CAM, space=SPACE, d_th=D_TH, tolerance=TOL, safety_radius=SAFETY,
+                           max_beams=10, max_horizon=2, render_options=tuple(RENDER.items()), fade=True)
+    plan = jax.jit(make_plan_step(config))(PlanState.create(config, G, SPACE.state(START)), jax.random.key(0))[1]
+    best = int(np.argmax(values))
+    np.testing.assert_allclose(float(plan.value), values[best], rtol=1e-4)
+    np.testing.assert_allclose(np.asarray(plan.gains), gains[best], rtol=1e-4, atol=1e-3)
+    # fading only removes novelty, so the best value never exceeds the plain search's
+    assert values[best] <= brute_force(2)[1].max() + 1e-3
