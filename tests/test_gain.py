@@ -111,8 +111,8 @@ def _brute_visibility(means, radii, opacity, cam, c2w):
 
 def test_visibility_against_brute_force():
     """Random clutter and a front / back pair on one line of sight: within 0.04 of float64 compositing
-    (`fast`, whose depth bins reorder close Gaussians: mean error < 0.01, max 0.15); a Gaussian behind an opaque one of the same
-    screen size is about half visible (the front footprint is a Gaussian profile)."""
+    (`fast`, whose depth bins reorder close Gaussians: mean error < 0.01, max 0.15); a Gaussian behind an
+    opaque one of the same screen size is about half visible (the front footprint is a Gaussian profile)."""
     rng = np.random.default_rng(3)
     n = 200  # random clutter at distinct depths in front of a camera at the origin looking along +y
     means = np.stack([rng.uniform(-2, 2, n), rng.uniform(3, 9, n), rng.uniform(-1.5, 1.5, n)], -1)

@@ -341,7 +341,8 @@ def test_refused_moves_are_invalid_at_every_step_in_both_directions():
     def uses(i):
         for j in range(2):
             a, b = path[i, j], path[i, j + 1]
-            if (np.allclose(a, seg[0]) and np.allclose(b, seg[1])) or (np.allclose(a, seg[1]) and np.allclose(b, seg[0])):
+            fwd = np.allclose(a, seg[0]) and np.allclose(b, seg[1])
+            if fwd or (np.allclose(a, seg[1]) and np.allclose(b, seg[0])):
                 return True
         return False
 
