@@ -85,7 +85,7 @@ def run_workers(args) -> None:
     procs = []
     for i in range(args.workers):
         core = cores[i % len(cores)]
-        cmd = [sys.executable, __file__] + [a for a in sys.argv[1:]] + ["--shard", str(i)]
+        cmd = [sys.executable, __file__, *sys.argv[1:], "--shard", str(i)]
         procs.append(subprocess.Popen(cmd, env=env, preexec_fn=lambda c=core: os.sched_setaffinity(0, {c})))
     try:
         codes = [p.wait() for p in procs]

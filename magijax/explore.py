@@ -33,7 +33,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from .actions import empty_refused, known_refused, scene_action_space
+from .actions import empty_refused, scene_action_space
 from .camera import Camera
 from .gain import mark_observed, visibility
 from .gaussians import Gaussians, radii_from_knn, sample_proxies
@@ -232,14 +232,12 @@ def _build(scene: Scene, cfg: ExploreConfig, policy: str, seed: int):
         k_occ, k_act = jax.random.split(key)
         agent = absorb(agent, refresh_occupancy(plan_cfg, plan_state(agent, refused), k_occ))
         g = agent.gaussians
-        nxt, _ = space.successors(agent.pose)
-        first_ok = ~known_refused(space.position(agent.pose), space.position(nxt), refused)
         if policy == "random":
-            a = random_action(space, agent.pose, g, safety, k_act, first_ok)
+            a = random_action(space, agent.pose, g, safety, k_act, refused=refused)
         else:
             a, target, abandoned = frontier_action(space, agent.pose, g, safety, proxies_j, agent.map.n_free,
                                                    agent.map.n_surface, neighbours, agent.target,
-                                                   agent.abandoned, k_act, first_ok)
+                                                   agent.abandoned, k_act, refused=refused)
             agent = agent.replace(target=target, abandoned=abandoned)
         return agent, a
 
