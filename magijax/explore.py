@@ -77,6 +77,8 @@ class ExploreConfig:
         although they can never be marked (they sit behind the median depth), and the agent can loop
         between two poses (docs/exploration.md).
       plan_fade: the beam search applies the same fade to each beam's novelty (`PlannerConfig.fade`).
+      discount: gamma of the beam search (`PlannerConfig.discount`): look-ahead step t's gain counts
+        gamma^t; 1 is the paper's plain sum.
     """
 
     plan_height: int = 64
@@ -100,6 +102,7 @@ class ExploreConfig:
     occupancy_budget: int | None = None
     fade_seen_through: bool = True
     plan_fade: bool = False
+    discount: float = 1.0
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -185,7 +188,8 @@ def _build(scene: Scene, cfg: ExploreConfig, policy: str, seed: int):
     d_th = scene.scale / 2.0
     nb, nh, nf = (1, 1, 1) if policy == "greedy" else (cfg.n_beams, cfg.horizon, cfg.replan_every)
     plan_cfg = PlannerConfig(cam=cam_plan, space=space, d_th=d_th, tolerance=tolerance, safety_radius=safety,
-                             max_beams=nb, max_horizon=nh, mode=cfg.mode, fade=cfg.plan_fade)
+                             max_beams=nb, max_horizon=nh, mode=cfg.mode, fade=cfg.plan_fade,
+                             discount=cfg.discount)
     neighbours = jnp.asarray(proxy_neighbours(proxies))
     proxies_j = jnp.asarray(proxies)
 

@@ -19,6 +19,10 @@ gain. The plan is the best final beam.
 Consequences (tested): ``n_beams = 1, horizon = 1`` is greedy next-best-view; ``n_beams >= A^(horizon-1)``
 equals exhaustive search over all ``A^horizon`` action sequences.
 
+Option beyond DESIGN (off by default): ``discount`` gamma < 1 weights the gain of look-ahead step t by
+gamma^t (candidate value ``value_b + gamma^t gain``), so of two plans that collect the same novelty the one
+that collects it sooner wins; the exhaustive-search equivalence holds with the discounted sum.
+
 Dead ends: a step at which no candidate is valid leaves the beams as they are (no move, gain 0); the plan
 then holds the best valid prefix and ``Plan.n_steps`` counts its moves. When not even the first move is
 valid, ``n_steps = 0``, ``valid = False`` and ``value = -inf`` (poses stay at the start, no NaN).
@@ -169,7 +173,7 @@ def _first_true(mask: jax.Array) -> jax.Array:
 def _search(g, cam: Camera, start, space: ActionSpace, n_beams, horizon, d_th, tolerance, safety_radius,
             *, max_beams: int, max_horizon: int, mode: str | None, render_batch: int | None,
             render_options: tuple = (), view_cache: bool = True, first_ok=None, refused=None,
-            fade: bool = False) -> Plan:
+            fade: bool = False, discount=1.0) -> Plan:
     n_actions = space.n_actions
     n_out, t_out = max_beams, max_horizon
     # At least two beam slots and two scan steps inside (the extra ones stay dead / masked): a beam axis
@@ -229,9 +233,10 @@ def _search(g, cam: Camera, start, space: ActionSpace, n_beams, horizon, d_th, t
 
         return jax.lax.fori_loop(0, (n_todo + per_batch - 1) // per_batch, body, acc)
 
-    def select(beams: BeamState, nxt, valid, gains, depth_of):
-        """Keep the n_beams best candidates; ``depth_of(order)`` gives the chosen views' depths."""
-        cand = jnp.where(valid, beams.value[parent_of] + gains, -jnp.inf)
+    def select(beams: BeamState, nxt, valid, gains, depth_of, weight):
+        """Keep the n_beams best candidates by ``value + weight x gain``; ``depth_of(order)`` gives the
+        chosen views' depths."""
+        cand = jnp.where(valid, beams.value[parent_of] + weight * gains, -jnp.inf)
         order = _top_candidates(cand, max_beams)
         value = jnp.where(slot < n_beams, cand[order], -jnp.inf)
         parent, action = order // n_actions, order % n_actions
@@ -245,7 +250,7 @@ def _search(g, cam: Camera, start, space: ActionSpace, n_beams, horizon, d_th, t
             novelty = novelty * (1.0 - jax.vmap(lambda c: visibility(g, cam, c, **kw))(new_c2w))
         return BeamState(pose=pose, novelty=novelty, value=value), (parent, action, gain, pose, new_c2w)
 
-    def expand_direct(carry, nxt, valid):
+    def expand_direct(carry, nxt, valid, weight):
         """Render every valid candidate with its parent's novelty."""
         beams, cache = carry
         c2w = beam_c2w(nxt)
@@ -257,10 +262,10 @@ def _search(g, cam: Camera, start, space: ActionSpace, n_beams, horizon, d_th, t
         init = (jnp.zeros((n_cand,), jnp.float32), jnp.zeros((n_cand,) + hw, jnp.float32))
         gains, depth = render_loop(lambda p, c: view(beams.novelty[p], c), (parent_of, c2w), valid, n_valid,
                                    init, write)
-        beams, record = select(beams, nxt, valid, gains, lambda order: depth[order])
+        beams, record = select(beams, nxt, valid, gains, lambda order: depth[order], weight)
         return (beams, cache), record + (n_valid,)
 
-    def expand_cached(carry, nxt, valid):
+    def expand_cached(carry, nxt, valid, weight):
         """Gains from the view cache; only poses never rendered in this search are rendered (once)."""
         beams, cache = carry
         keys = _pose_keys(nxt, n_cand)  # [B*A, K]
@@ -288,10 +293,10 @@ def _search(g, cam: Camera, start, space: ActionSpace, n_beams, horizon, d_th, t
         safe = jnp.minimum(entry, cap - 1)
         gains = jnp.einsum("bn,ban->ba", beams.novelty, contrib[safe].reshape(max_beams, n_actions, -1))
         gains = jnp.where(valid, gains.reshape(-1), 0.0)
-        beams, record = select(beams, nxt, valid, gains, lambda order: depth[safe[order]])
+        beams, record = select(beams, nxt, valid, gains, lambda order: depth[safe[order]], weight)
         return (beams, cache), record + (n_new,)
 
-    def hold(carry, nxt, valid):
+    def hold(carry, nxt, valid, weight):
         beams, _ = carry
         record = (slot, jnp.full((max_beams,), NO_ACTION, jnp.int32), jnp.zeros((max_beams,), jnp.float32),
                   beams.pose, beam_c2w(beams.pose), jnp.int32(0))
@@ -309,7 +314,8 @@ def _search(g, cam: Camera, start, space: ActionSpace, n_beams, horizon, d_th, t
         nxt = jax.tree_util.tree_map(lambda x: x.reshape((n_cand,) + x.shape[2:]), nxt)
         # cond (not select) so that masked steps of an unbatched run skip the renders; under vmap it
         # becomes a select and both branches run, with the same result
-        carry, record = jax.lax.cond(active, expand, hold, carry, nxt, valid.reshape(-1))
+        weight = jnp.power(discount, t.astype(jnp.float32))  # the gain of step t counts discount^t
+        carry, record = jax.lax.cond(active, expand, hold, carry, nxt, valid.reshape(-1), weight)
         return carry, (record, active)
 
     pose0 = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (max_beams,) + jnp.shape(x)), start)
@@ -366,6 +372,14 @@ def _check_positive(x, what: str, allow_zero: bool = False):
         raise ValueError(f"{what} must be a finite number {'>= 0' if allow_zero else '> 0'}, got {x!r}")
 
 
+def _check_discount(x):
+    if isinstance(x, jax.core.Tracer):
+        return
+    v = np.asarray(x, np.float64)
+    if v.shape != () or not 0.0 < v <= 1.0:
+        raise ValueError(f"discount must be a number in (0, 1], got {x!r}")
+
+
 def _options(options) -> tuple:
     """`render` keyword arguments as a hashable, sorted tuple of pairs (a static jit argument)."""
     if not options:
@@ -387,7 +401,7 @@ def _check_gaussians(g):
 def beam_search(g, cam: Camera, start, space: ActionSpace, n_beams=10, horizon=10, d_th=None, tolerance=None,
                 safety_radius=0.0, *, mode: str | None = None, max_beams: int | None = None,
                 max_horizon: int | None = None, render_batch: int | None = None,
-                render_options: dict | None = None, view_cache: bool = True) -> Plan:
+                render_options: dict | None = None, view_cache: bool = True, discount=1.0) -> Plan:
     """Beam search for the pose sequence of highest total coverage gain (module docstring).
 
     Args:
@@ -410,6 +424,9 @@ def beam_search(g, cam: Camera, start, space: ActionSpace, n_beams=10, horizon=1
         ``<novelty_b, d gain / d novelty>`` (`ViewCache`; the gain is linear in novelty). Same plan up to
         float rounding, 3-4x fewer renders in drone searches; memory ``C x (N + H W) x 4`` bytes with
         ``C = A (1 + (max_horizon - 1) max_beams)``. False renders every valid candidate.
+      discount: gamma in (0, 1]: the gain of look-ahead step t (0 = the next move) counts gamma^t in a
+        beam's value, so ``value = sum_t gamma^t gain_t`` (``Plan.gains`` stay undiscounted). 1 (the
+        default) is DESIGN's plain sum; traced, so new values reuse the executable.
 
     Returns: `Plan` with ``T = max_horizon`` steps and ``B = max_beams`` final beams.
 
@@ -441,6 +458,7 @@ def beam_search(g, cam: Camera, start, space: ActionSpace, n_beams=10, horizon=1
     _check_positive(d_th, "d_th")
     _check_positive(tolerance, "tolerance", allow_zero=True)
     _check_positive(safety_radius, "safety_radius", allow_zero=True)
+    _check_discount(discount)
     _check_gaussians(g)
     if not isinstance(space, ActionSpace):
         raise ValueError(f"space must be an ActionSpace (drone_grid(...), wheeled(...)), got {type(space).__name__}")
@@ -451,7 +469,8 @@ def beam_search(g, cam: Camera, start, space: ActionSpace, n_beams=10, horizon=1
                        jnp.asarray(d_th, jnp.float32), jnp.asarray(tolerance, jnp.float32),
                        jnp.asarray(safety_radius, jnp.float32), max_beams=max_beams, max_horizon=max_horizon,
                        mode=mode, render_batch=None if render_batch is None else int(render_batch),
-                       render_options=_options(render_options), view_cache=bool(view_cache))
+                       render_options=_options(render_options), view_cache=bool(view_cache),
+                       discount=jnp.asarray(discount, jnp.float32))
 
 
 # ------------------------------------------------------------------------------------------ plan step
@@ -477,6 +496,8 @@ class PlannerConfig:
       fade: after `mark_observed`, each kept beam's novelty is also multiplied by ``1 - visibility`` of its
         new view (`gain.visibility`), the update `explore` applies after real views; False (the default)
         keeps DESIGN's beam semantics exactly.
+      discount: gamma in (0, 1], the weight gamma^t of look-ahead step t's gain (see `beam_search`);
+        1 (the default) is DESIGN's plain sum of gains.
       occupancy_budget: proxies whose occupancy is recomputed per step (None: all of them). With a budget
         the step recomputes the ``occupancy_budget`` proxies seen since their last query first (stalest
         first), then the stalest others; the rest keep their opacity. See `refresh_occupancy`.
@@ -494,6 +515,7 @@ class PlannerConfig:
     render_options: tuple = ()
     view_cache: bool = True
     fade: bool = False
+    discount: float = 1.0
     occupancy: Any = None
     online_train: Any = None
     occupancy_budget: int | None = None
@@ -609,6 +631,7 @@ def make_plan_step(config: PlannerConfig):
     _check_positive(config.d_th, "d_th")
     _check_positive(config.tolerance, "tolerance", allow_zero=True)
     _check_positive(config.safety_radius, "safety_radius", allow_zero=True)
+    _check_discount(config.discount)
     if config.online_train is not None and getattr(config.occupancy, "name", None) != "learned":
         raise ValueError("online training needs the learned occupancy backend")
 
@@ -619,7 +642,7 @@ def make_plan_step(config: PlannerConfig):
                        max_beams=config.max_beams, max_horizon=config.max_horizon, mode=config.mode,
                        render_batch=config.render_batch, render_options=_options(config.render_options),
                        view_cache=config.view_cache, first_ok=state.first_ok, refused=state.refused,
-                       fade=config.fade)
+                       fade=config.fade, discount=jnp.float32(config.discount))
         return state, plan
 
     return plan_step

@@ -358,6 +358,21 @@ def test_refused_moves_are_invalid_at_every_step_in_both_directions():
     np.testing.assert_allclose(float(plan.value), want[i_want], rtol=1e-4)
 
 
+def test_discount_equals_exhaustive_search_over_the_discounted_sum():
+    """discount = 0.5: n_beams = A^(horizon - 1) equals the argmax of sum_t 0.5^t gain_t over all 10^3
+    sequences, and the plan reports undiscounted gains."""
+    seqs, value, gains, valid, poses = brute_force(3)
+    disc = np.where(valid.all(1), (gains * 0.5 ** np.arange(3)).sum(1), -np.inf)
+    best = int(np.argmax(disc))
+    assert int(np.argmax(value)) != best  # the discount changes the winner here
+    plan = search(n_beams=100, horizon=3, discount=0.5)
+    np.testing.assert_allclose(plan.value, disc[best], rtol=1e-5)
+    np.testing.assert_array_equal(plan.actions, seqs[best])
+    np.testing.assert_allclose(plan.gains, gains[best], rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="discount"):
+        search(discount=0.0)
+
+
 def test_known_refused_matches_either_direction_only():
     from magijax.actions import empty_refused, known_refused
 
