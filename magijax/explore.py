@@ -77,6 +77,10 @@ class ExploreConfig:
         although they can never be marked (they sit behind the median depth), and the agent can loop
         between two poses (docs/exploration.md).
       plan_fade: the beam search applies the same fade to each beam's novelty (`PlannerConfig.fade`).
+      trust_carving: proxies carved free (and never seen as surface) are not obstacles nor Gaussians,
+        whatever the occupancy model predicts (`PlannerConfig.trust_carving`). Without it the learned
+        model's phantom occupancy in space the camera has seen through can cage the agent: every move
+        blocked by imagined obstacles (docs/exploration.md).
       discount: gamma of the beam search (`PlannerConfig.discount`): look-ahead step t's gain counts
         gamma^t; 1 is the paper's plain sum.
     """
@@ -103,6 +107,7 @@ class ExploreConfig:
     fade_seen_through: bool = True
     plan_fade: bool = False
     discount: float = 1.0
+    trust_carving: bool = True
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -189,7 +194,7 @@ def _build(scene: Scene, cfg: ExploreConfig, policy: str, seed: int):
     nb, nh, nf = (1, 1, 1) if policy == "greedy" else (cfg.n_beams, cfg.horizon, cfg.replan_every)
     plan_cfg = PlannerConfig(cam=cam_plan, space=space, d_th=d_th, tolerance=tolerance, safety_radius=safety,
                              max_beams=nb, max_horizon=nh, mode=cfg.mode, fade=cfg.plan_fade,
-                             discount=cfg.discount)
+                             discount=cfg.discount, trust_carving=cfg.trust_carving)
     neighbours = jnp.asarray(proxy_neighbours(proxies))
     proxies_j = jnp.asarray(proxies)
 

@@ -56,6 +56,7 @@ from flax import struct
 from .actions import ActionSpace, legal_moves
 from .camera import Camera
 from .gaussians import opacity_from_occupancy
+from .occupancy.mapping import carving_labels
 from .gain import coverage_gain, mark_observed, visibility
 from .splat import render
 
@@ -498,6 +499,10 @@ class PlannerConfig:
         keeps DESIGN's beam semantics exactly.
       discount: gamma in (0, 1], the weight gamma^t of look-ahead step t's gain (see `beam_search`);
         1 (the default) is DESIGN's plain sum of gains.
+      trust_carving: with an occupancy backend, proxies the map has carved free and never seen as surface
+        (``n_free > 0``, ``n_surface == 0``: the sensor saw past them) get opacity 0 whatever the backend
+        predicts, so an imagined obstacle can never sit where the depth camera has seen empty space.
+        False (the default) keeps the backend's occupancy as it is.
       occupancy_budget: proxies whose occupancy is recomputed per step (None: all of them). With a budget
         the step recomputes the ``occupancy_budget`` proxies seen since their last query first (stalest
         first), then the stalest others; the rest keep their opacity. See `refresh_occupancy`.
@@ -516,6 +521,7 @@ class PlannerConfig:
     view_cache: bool = True
     fade: bool = False
     discount: float = 1.0
+    trust_carving: bool = False
     occupancy: Any = None
     online_train: Any = None
     occupancy_budget: int | None = None
@@ -585,7 +591,8 @@ def refresh_occupancy(config: PlannerConfig, state: PlanState, key) -> PlanState
     range) have no occupancy: they stay at 0.5 and are not Gaussians (opacity 0), as in the authors' code.
     With ``config.occupancy_budget = M < N`` only M proxies are recomputed: first those seen since their
     last query (``seen_at > queried_at``), stalest first, then the stalest of the others; ``map.queried_at``
-    records when. Without a budget every proxy is recomputed each step.
+    records when. Without a budget every proxy is recomputed each step. With ``config.trust_carving`` the
+    proxies carved free (and never observed as surface) then get opacity 0, every step.
     """
     params, opt_state, loss = state.params, state.opt_state, jnp.float32(0.0)
     if config.online_train is not None:
@@ -611,6 +618,9 @@ def refresh_occupancy(config: PlannerConfig, state: PlanState, key) -> PlanState
             g = g.replace(opacity=g.opacity.at[rows].set(opacity_from_occupancy(prob)))
             m = m.replace(queried_at=m.queried_at.at[rows].set(jnp.where(seen[rows], m.camera_count,
                                                                         m.queried_at[rows])))
+        if config.trust_carving:  # what the sensor saw through is empty, whatever the backend says
+            label, known = carving_labels(m.n_free, m.n_surface)
+            g = g.replace(opacity=jnp.where(known & (label == 0.0), 0.0, g.opacity))
     return state.replace(gaussians=g, map=m, params=params, opt_state=opt_state, loss=loss)
 
 

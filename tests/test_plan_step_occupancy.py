@@ -120,3 +120,32 @@ def test_occupancy_budget_refreshes_due_proxies_round_robin():
     assert done.sum() == seen.sum()
     np.testing.assert_allclose(np.asarray(st.gaussians.opacity), want, atol=1e-6)
     assert step._cache_size() == 1
+
+
+def test_trust_carving_clears_what_the_sensor_saw_through():
+    """A backend that calls every seen proxy occupied (0.9): with trust_carving the proxies in front of the
+    observed wall (camera depth < 6 m - tolerance, inside the frustum; brute force in float64) get opacity 0,
+    the wall layer and the proxies behind it keep 0.9, never-seen ones stay 0; same with a budget."""
+    cfg, state, _, _, proxies = setup()
+    oracle = OccupancyBackend("oracle")
+    state = state.replace(params={"prob": jnp.full((300,), 0.9, jnp.float32)})
+    rel = np.asarray(proxies, np.float64) - np.array([-6.0, 0.0, 5.0])
+    z = rel[:, 0]
+    f = 6.0 / np.tan(np.radians(30.0))
+    u = f * (-rel[:, 1]) / np.maximum(z, 1e-9) + 8.0
+    v = f * (-rel[:, 2]) / np.maximum(z, 1e-9) + 6.0
+    inside = (z > 1e-6) & (u >= 0) & (u < 16) & (v >= 0) & (v < 12) & (z < 30.0)
+    margin = (np.abs(u - np.round(u)) < 1e-3) | (np.abs(v - np.round(v)) < 1e-3) | (np.abs(z - 5.5) < 1e-3)
+    carved = inside & (z < 6.0 - 0.5)
+    want = np.where(inside & ~carved, 0.9, 0.0)
+    assert carved.sum() > 5 and (inside & ~carved).sum() > 5
+    from magijax.planner import refresh_occupancy
+    for budget in (None, 64):
+        c = dataclasses.replace(cfg, occupancy=oracle, online_train=None, occupancy_budget=budget)
+        plain = refresh_occupancy(c, state, jax.random.PRNGKey(0))
+        st = refresh_occupancy(dataclasses.replace(c, trust_carving=True), state, jax.random.PRNGKey(0))
+        op, op0 = np.asarray(st.gaussians.opacity), np.asarray(plain.gaussians.opacity)
+        q = np.asarray(st.map.queried_at) > 0
+        np.testing.assert_allclose(op[q & ~margin], want[q & ~margin], atol=1e-6)
+        np.testing.assert_array_equal(op[~margin], np.where(carved, 0.0, op0)[~margin])  # nothing else changes
+        assert (op0[carved & q & ~margin] == np.float32(0.9)).all()  # without it they were obstacles
