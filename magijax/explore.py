@@ -83,6 +83,7 @@ class ExploreConfig:
         blocked by imagined obstacles (docs/exploration.md).
       discount: gamma of the beam search (`PlannerConfig.discount`): look-ahead step t's gain counts
         gamma^t; 1 is the paper's plain sum.
+      unseen_opacity: opacity of never-seen proxies (`PlannerConfig.unseen_opacity`; 0: not Gaussians).
     """
 
     plan_height: int = 64
@@ -108,6 +109,7 @@ class ExploreConfig:
     plan_fade: bool = False
     discount: float = 1.0
     trust_carving: bool = True
+    unseen_opacity: float = 0.0
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -194,7 +196,8 @@ def _build(scene: Scene, cfg: ExploreConfig, policy: str, seed: int):
     nb, nh, nf = (1, 1, 1) if policy == "greedy" else (cfg.n_beams, cfg.horizon, cfg.replan_every)
     plan_cfg = PlannerConfig(cam=cam_plan, space=space, d_th=d_th, tolerance=tolerance, safety_radius=safety,
                              max_beams=nb, max_horizon=nh, mode=cfg.mode, fade=cfg.plan_fade,
-                             discount=cfg.discount, trust_carving=cfg.trust_carving)
+                             discount=cfg.discount, trust_carving=cfg.trust_carving,
+                             unseen_opacity=cfg.unseen_opacity)
     neighbours = jnp.asarray(proxy_neighbours(proxies))
     proxies_j = jnp.asarray(proxies)
 

@@ -503,6 +503,10 @@ class PlannerConfig:
         (``n_free > 0``, ``n_surface == 0``: the sensor saw past them) get opacity 0 whatever the backend
         predicts, so an imagined obstacle can never sit where the depth camera has seen empty space.
         False (the default) keeps the backend's occupancy as it is.
+      unseen_opacity: with an occupancy backend, the opacity of proxies never seen (``map.seen_at == 0``),
+        in [0, 0.5] so they are never obstacles; their novelty is untouched (1 until a real view marks
+        them). A thin fog over space no view has covered, so a move's gain counts what it would reveal there.
+        0 (the default) is the authors' code: never-seen proxies are not Gaussians.
       occupancy_budget: proxies whose occupancy is recomputed per step (None: all of them). With a budget
         the step recomputes the ``occupancy_budget`` proxies seen since their last query first (stalest
         first), then the stalest others; the rest keep their opacity. See `refresh_occupancy`.
@@ -522,6 +526,7 @@ class PlannerConfig:
     fade: bool = False
     discount: float = 1.0
     trust_carving: bool = False
+    unseen_opacity: float = 0.0
     occupancy: Any = None
     online_train: Any = None
     occupancy_budget: int | None = None
@@ -621,6 +626,9 @@ def refresh_occupancy(config: PlannerConfig, state: PlanState, key) -> PlanState
         if config.trust_carving:  # what the sensor saw through is empty, whatever the backend says
             label, known = carving_labels(m.n_free, m.n_surface)
             g = g.replace(opacity=jnp.where(known & (label == 0.0), 0.0, g.opacity))
+        if config.unseen_opacity:  # fog over never-seen space; seen but not yet queried: no Gaussian
+            op = jnp.where(m.queried_at > 0, g.opacity, 0.0)
+            g = g.replace(opacity=jnp.where(seen, op, jnp.float32(config.unseen_opacity)))
     return state.replace(gaussians=g, map=m, params=params, opt_state=opt_state, loss=loss)
 
 

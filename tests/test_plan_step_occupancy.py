@@ -149,3 +149,46 @@ def test_trust_carving_clears_what_the_sensor_saw_through():
         np.testing.assert_allclose(op[q & ~margin], want[q & ~margin], atol=1e-6)
         np.testing.assert_array_equal(op[~margin], np.where(carved, 0.0, op0)[~margin])  # nothing else changes
         assert (op0[carved & q & ~margin] == np.float32(0.9)).all()  # without it they were obstacles
+
+
+def test_unseen_opacity_is_a_fog_over_never_seen_space_and_never_an_obstacle():
+    """unseen_opacity = 0.2: the proxies outside the one view's frustum (brute force in float64) get 0.2,
+    the seen ones the backend's 0.9 once queried and 0 before (with a budget); the fog blocks no move, and a
+    view turned away from the seen wall gains only with the fog."""
+    cfg, state, _, _, proxies = setup()
+    oracle = OccupancyBackend("oracle")
+    state = state.replace(params={"prob": jnp.full((300,), 0.9, jnp.float32)})
+    rel = np.asarray(proxies, np.float64) - np.array([-6.0, 0.0, 5.0])
+    z = rel[:, 0]
+    f = 6.0 / np.tan(np.radians(30.0))
+    u = f * (-rel[:, 1]) / np.maximum(z, 1e-9) + 8.0
+    v = f * (-rel[:, 2]) / np.maximum(z, 1e-9) + 6.0
+    inside = (z > 1e-6) & (u >= 0) & (u < 16) & (v >= 0) & (v < 12) & (z < 30.0)
+    margin = (np.abs(u - np.round(u)) < 1e-3) | (np.abs(v - np.round(v)) < 1e-3)
+    from magijax.actions import legal_moves
+    from magijax.gain import coverage_gain
+    from magijax.planner import refresh_occupancy
+    from magijax.splat import render
+    for budget in (None, 64):
+        c = dataclasses.replace(cfg, occupancy=oracle, online_train=None, occupancy_budget=budget,
+                                safety_radius=3.0)
+        plain = refresh_occupancy(c, state, jax.random.PRNGKey(0))
+        fog = refresh_occupancy(dataclasses.replace(c, unseen_opacity=0.2), state, jax.random.PRNGKey(0))
+        op, op0 = np.asarray(fog.gaussians.opacity), np.asarray(plain.gaussians.opacity)
+        q = np.asarray(fog.map.queried_at) > 0
+        want = np.where(inside, np.where(q, 0.9, 0.0), 0.2)
+        np.testing.assert_allclose(op[~margin], want[~margin], atol=1e-6)
+        np.testing.assert_array_equal(op[inside & ~margin], op0[inside & ~margin])  # seen: unchanged
+        assert (~inside).sum() > 20 and (op0[~inside & ~margin] == 0).all()
+        # the fog is not an obstacle: the same moves are legal with and without it
+        pose = c.space.state((1, 1, 0, 2, 0))
+        np.testing.assert_array_equal(legal_moves(c.space, pose, fog.gaussians, 3.0)[1],
+                                      legal_moves(c.space, pose, plain.gaussians, 3.0)[1])
+    # looking back (azimuth 180 deg) from the observing camera sees no seen proxy: only the fog is rendered,
+    # novel (novelty 1) wherever it is, and under the gain's median-depth rule (4 m of box behind the camera
+    # holds too little fog for T to fall to 0.5) it gains nothing here
+    back = c2w_from_angles(jnp.array([-6.0, 0.0, 5.0]), 0.0, 180.0)
+    r0, r1 = render(plain.gaussians, CAM, back), render(fog.gaussians, CAM, back)
+    assert float(r0.alpha.max()) == 0.0 and 0.0 < float(r1.alpha.max()) < 0.5
+    np.testing.assert_allclose(r1.novelty, r1.alpha, atol=1e-6)
+    assert float(coverage_gain(r1, 5.0)) == 0.0
