@@ -83,7 +83,11 @@ class ExploreConfig:
         blocked by imagined obstacles (docs/exploration.md).
       discount: gamma of the beam search (`PlannerConfig.discount`): look-ahead step t's gain counts
         gamma^t; 1 is the paper's plain sum.
-      unseen_opacity: opacity of never-seen proxies (`PlannerConfig.unseen_opacity`; 0: not Gaussians).
+      unseen_opacity: opacity of the never-seen proxies, a thin fog that is never an obstacle
+        (`PlannerConfig.unseen_opacity`), so a move's gain counts the never-seen space it would look into.
+        0 is the authors' rule (never-seen proxies are not Gaussians); then the imagined map holds only what
+        the views covered, a 10-step plan is worth little more than its first 2-3 moves and magician starts
+        slowly (docs/exploration.md).
     """
 
     plan_height: int = 64
@@ -109,7 +113,7 @@ class ExploreConfig:
     plan_fade: bool = False
     discount: float = 1.0
     trust_carving: bool = True
-    unseen_opacity: float = 0.0
+    unseen_opacity: float = 0.15
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -53,7 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from .actions import ActionSpace, legal_moves
+from .actions import OCCUPIED_OPACITY, ActionSpace, legal_moves
 from .camera import Camera
 from .gaussians import opacity_from_occupancy
 from .occupancy.mapping import carving_labels
@@ -599,6 +599,9 @@ def refresh_occupancy(config: PlannerConfig, state: PlanState, key) -> PlanState
     records when. Without a budget every proxy is recomputed each step. With ``config.trust_carving`` the
     proxies carved free (and never observed as surface) then get opacity 0, every step.
     """
+    if not 0.0 <= float(config.unseen_opacity) <= OCCUPIED_OPACITY:
+        raise ValueError(f"unseen_opacity must lie in [0, {OCCUPIED_OPACITY}] (above it the fog would be an "
+                         f"obstacle), got {config.unseen_opacity}")
     params, opt_state, loss = state.params, state.opt_state, jnp.float32(0.0)
     if config.online_train is not None:
         params, opt_state, loss = config.online_train(params, opt_state, state.map, state.gaussians.means, key)

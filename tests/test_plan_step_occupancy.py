@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import pytest
 
 from magijax.actions import drone_grid
 from magijax.camera import Camera, c2w_from_angles
@@ -192,3 +193,6 @@ def test_unseen_opacity_is_a_fog_over_never_seen_space_and_never_an_obstacle():
     assert float(r0.alpha.max()) == 0.0 and 0.0 < float(r1.alpha.max()) < 0.5
     np.testing.assert_allclose(r1.novelty, r1.alpha, atol=1e-6)
     assert float(coverage_gain(r1, 5.0)) == 0.0
+    for bad in (-0.1, 0.6):
+        with pytest.raises(ValueError, match="unseen_opacity"):
+            refresh_occupancy(dataclasses.replace(c, unseen_opacity=bad), state, jax.random.PRNGKey(0))
