@@ -597,7 +597,9 @@ def refresh_occupancy(config: PlannerConfig, state: PlanState, key) -> PlanState
     With ``config.occupancy_budget = M < N`` only M proxies are recomputed: first those seen since their
     last query (``seen_at > queried_at``), stalest first, then the stalest of the others; ``map.queried_at``
     records when. Without a budget every proxy is recomputed each step. With ``config.trust_carving`` the
-    proxies carved free (and never observed as surface) then get opacity 0, every step.
+    proxies carved free (and never observed as surface) then get opacity 0, every step. With
+    ``config.unseen_opacity = a > 0`` the never-seen proxies get opacity ``a`` (a fog, never an obstacle)
+    and seen proxies not yet queried get 0.
     """
     if not 0.0 <= float(config.unseen_opacity) <= OCCUPIED_OPACITY:
         raise ValueError(f"unseen_opacity must lie in [0, {OCCUPIED_OPACITY}] (above it the fog would be an "
