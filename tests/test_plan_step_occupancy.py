@@ -44,6 +44,18 @@ def setup():
     return cfg, state, backend, online, proxies
 
 
+def frustum_float64(proxies):
+    """Brute force in float64 for the one view of `setup`: camera at (-6, 0, 5) looking along +x (camera z),
+    image 12 x 16, 60 deg vertical, range 30 m. Returns (z, u, v, inside)."""
+    rel = np.asarray(proxies, np.float64) - np.array([-6.0, 0.0, 5.0])
+    z = rel[:, 0]
+    f = 6.0 / np.tan(np.radians(30.0))
+    u = f * (-rel[:, 1]) / np.maximum(z, 1e-9) + 8.0  # camera x = -world y
+    v = f * (-rel[:, 2]) / np.maximum(z, 1e-9) + 6.0  # camera y = -world z
+    inside = (z > 1e-6) & (u >= 0) & (u < 16) & (v >= 0) & (v < 12) & (z < 30.0)
+    return z, u, v, inside
+
+
 def test_one_program_trains_queries_and_plans():
     cfg, state, backend, online, proxies = setup()
     step = jax.jit(make_plan_step(cfg))
@@ -85,13 +97,7 @@ def test_without_training_the_query_still_sets_opacities():
 
 def test_seen_proxies_are_those_inside_a_frustum_within_range():
     _, state, _, _, proxies = setup()
-    # brute force in float64: camera at (-6, 0, 5) looking along +x (camera z), image 12 x 16, 60 deg vertical
-    rel = np.asarray(proxies, np.float64) - np.array([-6.0, 0.0, 5.0])
-    z = rel[:, 0]
-    f = 6.0 / np.tan(np.radians(30.0))
-    u = f * (-rel[:, 1]) / np.maximum(z, 1e-9) + 8.0  # camera x = -world y
-    v = f * (-rel[:, 2]) / np.maximum(z, 1e-9) + 6.0  # camera y = -world z
-    want = (z > 1e-6) & (u >= 0) & (u < 16) & (v >= 0) & (v < 12) & (z < 30.0)
+    _, u, v, want = frustum_float64(proxies)
     margin = (np.abs(u - np.round(u)) < 1e-3) | (np.abs(v - np.round(v)) < 1e-3)  # pixel-edge ties
     got = np.asarray(state.map.seen_at) > 0
     assert want.sum() > 20 and np.array_equal(got[~margin], want[~margin])
@@ -130,12 +136,7 @@ def test_trust_carving_clears_what_the_sensor_saw_through():
     cfg, state, _, _, proxies = setup()
     oracle = OccupancyBackend("oracle")
     state = state.replace(params={"prob": jnp.full((300,), 0.9, jnp.float32)})
-    rel = np.asarray(proxies, np.float64) - np.array([-6.0, 0.0, 5.0])
-    z = rel[:, 0]
-    f = 6.0 / np.tan(np.radians(30.0))
-    u = f * (-rel[:, 1]) / np.maximum(z, 1e-9) + 8.0
-    v = f * (-rel[:, 2]) / np.maximum(z, 1e-9) + 6.0
-    inside = (z > 1e-6) & (u >= 0) & (u < 16) & (v >= 0) & (v < 12) & (z < 30.0)
+    z, u, v, inside = frustum_float64(proxies)
     margin = (np.abs(u - np.round(u)) < 1e-3) | (np.abs(v - np.round(v)) < 1e-3) | (np.abs(z - 5.5) < 1e-3)
     carved = inside & (z < 6.0 - 0.5)
     want = np.where(inside & ~carved, 0.9, 0.0)
@@ -154,17 +155,12 @@ def test_trust_carving_clears_what_the_sensor_saw_through():
 
 def test_unseen_opacity_is_a_fog_over_never_seen_space_and_never_an_obstacle():
     """unseen_opacity = 0.2: the proxies outside the one view's frustum (brute force in float64) get 0.2,
-    the seen ones the backend's 0.9 once queried and 0 before (with a budget); the fog blocks no move, and a
-    view turned away from the seen wall gains only with the fog."""
+    the seen ones the backend's 0.9 once queried and 0 before (with a budget); the fog blocks no move; a
+    view turned away from the seen wall renders only the fog, all of it novel."""
     cfg, state, _, _, proxies = setup()
     oracle = OccupancyBackend("oracle")
     state = state.replace(params={"prob": jnp.full((300,), 0.9, jnp.float32)})
-    rel = np.asarray(proxies, np.float64) - np.array([-6.0, 0.0, 5.0])
-    z = rel[:, 0]
-    f = 6.0 / np.tan(np.radians(30.0))
-    u = f * (-rel[:, 1]) / np.maximum(z, 1e-9) + 8.0
-    v = f * (-rel[:, 2]) / np.maximum(z, 1e-9) + 6.0
-    inside = (z > 1e-6) & (u >= 0) & (u < 16) & (v >= 0) & (v < 12) & (z < 30.0)
+    _, u, v, inside = frustum_float64(proxies)
     margin = (np.abs(u - np.round(u)) < 1e-3) | (np.abs(v - np.round(v)) < 1e-3)
     from magijax.actions import legal_moves
     from magijax.gain import coverage_gain
