@@ -380,15 +380,16 @@ def segment_blocked(points, occupied, p0, p1, radius) -> jax.Array:
     return (r > 0) & jnp.any(occupied & (t > 0) & (dist2 < r * r))
 
 
-def known_refused(p0, p1, refused) -> jax.Array:
-    """``[...]`` bool: the straight move ``p0 -> p1`` (``[..., 3]`` each) is one the simulator refused before,
-    in either direction (a refused segment meets the true mesh both ways).
+def known_move(p0, p1, memory) -> jax.Array:
+    """``[...]`` bool: the straight move ``p0 -> p1`` (``[..., 3]`` each) is one of the remembered moves, in
+    either direction (a move the simulator refused meets the true mesh both ways; a move the agent flew is
+    free both ways).
 
-    ``refused: [M, 2, 3]`` the (start, end) positions of refused moves, metres; NaN rows are empty slots.
-    Endpoints match within 1e-3 of the refused move's length (refused moves have length > 0:
-    `sensor.segment_hits_mesh` never blocks a rotation in place).
+    ``memory: [M, 2, 3]`` the (start, end) positions of remembered moves, metres; NaN rows are empty slots.
+    Endpoints match within 1e-3 of the remembered move's length (remembered moves have length > 0:
+    `sensor.segment_hits_mesh` never blocks a rotation in place, and only translations are remembered as flown).
     """
-    b0, b1 = refused[:, 0], refused[:, 1]
+    b0, b1 = memory[:, 0], memory[:, 1]
     eps = 1e-3 * jnp.linalg.norm(b1 - b0, axis=-1)  # [M]; NaN for empty slots, so they never match
 
     def close(a, b):
@@ -399,12 +400,12 @@ def known_refused(p0, p1, refused) -> jax.Array:
     return jnp.any(same, axis=-1)
 
 
-def empty_refused(capacity: int) -> np.ndarray:
-    """An empty ``[capacity, 2, 3]`` refused-move memory (NaN rows) for `known_refused`."""
+def empty_moves(capacity: int) -> np.ndarray:
+    """An empty ``[capacity, 2, 3]`` move memory (NaN rows) for `known_move`."""
     return np.full((int(capacity), 2, 3), np.nan, np.float32)
 
 
-def legal_moves(space: ActionSpace, state, g, safety_radius, refused=None) -> tuple[Any, jax.Array]:
+def legal_moves(space: ActionSpace, state, g, safety_radius, refused=None, flown=None) -> tuple[Any, jax.Array]:
     """All successors of one pose and their validity for the planner.
 
     Args:
@@ -412,17 +413,21 @@ def legal_moves(space: ActionSpace, state, g, safety_radius, refused=None) -> tu
       state: one pose of ``space``.
       g: `Gaussians` (only ``means: [N, 3]`` and ``opacity: [N]`` are read).
       safety_radius: metres; 0 disables the collision test.
-      refused: optional ``[M, 2, 3]`` moves the simulator refused before (`known_refused`); they are invalid.
+      refused: optional ``[M, 2, 3]`` moves the simulator refused before (`known_move`); they are invalid.
+      flown: optional ``[M, 2, 3]`` moves the agent has flown (`known_move`); they are valid whatever the
+        imagined occupancy says (the agent has been along them, so it can always retrace its path).
 
     Returns: (successor states with leading ``[A]``, valid ``[A]`` bool): inside the camera box, not
-    blocked by an imagined-occupied Gaussian (opacity > 0.5) along the move (`segment_blocked`) and not a
-    known refused move.
+    blocked by an imagined-occupied Gaussian (opacity > 0.5) along the move (`segment_blocked`) unless
+    flown before, and not a known refused move.
     """
     nxt, ok = space.successors(state)
     p0 = space.position(state)
     p1 = space.position(nxt)  # [A, 3]
     occupied = g.opacity > OCCUPIED_OPACITY
     blocked = jax.vmap(lambda q: segment_blocked(g.means, occupied, p0, q, safety_radius))(p1)
+    if flown is not None:
+        blocked = blocked & ~known_move(p0, p1, jnp.asarray(flown, jnp.float32))
     if refused is not None:
-        blocked = blocked | known_refused(p0, p1, jnp.asarray(refused, jnp.float32))
+        blocked = blocked | known_move(p0, p1, jnp.asarray(refused, jnp.float32))
     return nxt, ok & ~blocked

@@ -33,7 +33,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from .actions import empty_refused, scene_action_space
+from .actions import empty_moves, known_move, scene_action_space
 from .camera import Camera
 from .gain import mark_observed, visibility
 from .gaussians import Gaussians, radii_from_knn, sample_proxies
@@ -49,6 +49,7 @@ from .sensor import DEFAULT_MAX_RANGE_FRACTION, backproject, capture_depth, segm
 
 OCCUPANCY_BACKENDS = ("learned", "carving", "oracle")
 REFUSED_MEMORY = 256  # refused moves remembered per episode (a ring)
+FLOWN_MEMORY = 256  # distinct flown moves remembered per episode (a ring)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -214,9 +215,9 @@ def _build(scene: Scene, cfg: ExploreConfig, policy: str, seed: int):
     plan_cfg = dataclasses.replace(plan_cfg, occupancy=backend, online_train=online,
                                    occupancy_budget=cfg.occupancy_budget)
 
-    def plan_state(agent: Agent, refused) -> PlanState:
-        return PlanState.create(plan_cfg, agent.gaussians, agent.pose, refused=refused, map=agent.map,
-                                params=agent.params, opt_state=agent.opt_state)
+    def plan_state(agent: Agent, refused, flown) -> PlanState:
+        return PlanState.create(plan_cfg, agent.gaussians, agent.pose, refused=refused, flown=flown,
+                                map=agent.map, params=agent.params, opt_state=agent.opt_state)
 
     def absorb(agent: Agent, st: PlanState) -> Agent:
         return agent.replace(gaussians=st.gaussians, map=st.map, params=st.params, opt_state=st.opt_state)
@@ -239,21 +240,21 @@ def _build(scene: Scene, cfg: ExploreConfig, policy: str, seed: int):
     plan_step = make_plan_step(plan_cfg)
 
     @jax.jit
-    def plan(agent: Agent, refused, key):
-        st, p = plan_step(plan_state(agent, refused), key)
+    def plan(agent: Agent, refused, flown, key):
+        st, p = plan_step(plan_state(agent, refused, flown), key)
         return absorb(agent, st), p
 
     @jax.jit
-    def act(agent: Agent, refused, key):
+    def act(agent: Agent, refused, flown, key):
         k_occ, k_act = jax.random.split(key)
-        agent = absorb(agent, refresh_occupancy(plan_cfg, plan_state(agent, refused), k_occ))
+        agent = absorb(agent, refresh_occupancy(plan_cfg, plan_state(agent, refused, flown), k_occ))
         g = agent.gaussians
         if policy == "random":
-            a = random_action(space, agent.pose, g, safety, k_act, refused=refused)
+            a = random_action(space, agent.pose, g, safety, k_act, refused=refused, flown=flown)
         else:
             a, target, abandoned = frontier_action(space, agent.pose, g, safety, proxies_j, agent.map.n_free,
                                                    agent.map.n_surface, neighbours, agent.target,
-                                                   agent.abandoned, k_act, refused=refused)
+                                                   agent.abandoned, k_act, refused=refused, flown=flown)
             agent = agent.replace(target=target, abandoned=abandoned)
         return agent, a
 
@@ -323,7 +324,9 @@ def explore(scene: Scene | str, policy: str = "magician", steps: int = 100, seed
     plan_s = np.zeros(steps + 1)
     points, frames = [], []
     queue: list[tuple[int, float]] = []  # planned (action, gain) still to execute
-    refused_mem = empty_refused(REFUSED_MEMORY)  # moves the simulator refused (a ring), never tried again
+    refused_mem = empty_moves(REFUSED_MEMORY)  # moves the simulator refused (a ring), never tried again
+    flown_mem = empty_moves(FLOWN_MEMORY)  # moves the agent flew (a ring): it may always fly them again
+    n_flown = 0
     compile_s = 0.0
     bar = None
     if progress:
@@ -352,13 +355,13 @@ def explore(scene: Scene | str, policy: str = "magician", steps: int = 100, seed
         t_dec = time.perf_counter()
         if policy in ("magician", "greedy"):
             if not queue:
-                agent, p = plan_fn(agent, jnp.asarray(refused_mem), k_act)
+                agent, p = plan_fn(agent, jnp.asarray(refused_mem), jnp.asarray(flown_mem), k_act)
                 n = int(p.n_steps)
                 acts, gs = np.asarray(p.actions), np.asarray(p.gains)
                 queue = [(int(acts[i]), float(gs[i])) for i in range(min(n, b["n_f"]))]
             action, gain = queue.pop(0) if queue else (NO_ACTION, 0.0)
         else:
-            agent, a = act_fn(agent, jnp.asarray(refused_mem), k_act)
+            agent, a = act_fn(agent, jnp.asarray(refused_mem), jnp.asarray(flown_mem), k_act)
             action, gain = int(a), 0.0
         jax.block_until_ready(agent)
         plan_s[t] = time.perf_counter() - t_dec
@@ -370,6 +373,11 @@ def explore(scene: Scene | str, policy: str = "magician", steps: int = 100, seed
             p0, p1 = np.asarray(space.position(agent.pose)), np.asarray(space.position(nxt))
             if bool(ok) and not segment_hits_mesh(scene, p0, p1, b["margin"]):
                 agent = agent.replace(pose=nxt)
+                if np.any(p0 != p1) and not bool(known_move(p0, p1, jnp.asarray(flown_mem))):
+                    # the agent has been along it, so it can always come back, whatever the imagined map
+                    # comes to predict there later (surfaces seen beside a narrow passage)
+                    flown_mem[n_flown % FLOWN_MEMORY] = (p0, p1)
+                    n_flown += 1
             else:
                 # the agent bumped: it stays, remembers the move (both ways) as impossible, and replans
                 refused[t] = True

@@ -173,7 +173,7 @@ def _first_true(mask: jax.Array) -> jax.Array:
 
 def _search(g, cam: Camera, start, space: ActionSpace, n_beams, horizon, d_th, tolerance, safety_radius,
             *, max_beams: int, max_horizon: int, mode: str | None, render_batch: int | None,
-            render_options: tuple = (), view_cache: bool = True, first_ok=None, refused=None,
+            render_options: tuple = (), view_cache: bool = True, first_ok=None, refused=None, flown=None,
             fade: bool = False, discount=1.0) -> Plan:
     n_actions = space.n_actions
     n_out, t_out = max_beams, max_horizon
@@ -307,7 +307,7 @@ def _search(g, cam: Camera, start, space: ActionSpace, n_beams, horizon, d_th, t
 
     def step(carry, t):
         beams, _ = carry
-        nxt, ok = jax.vmap(lambda s: legal_moves(space, s, g, safety_radius, refused))(beams.pose)  # [B, A]
+        nxt, ok = jax.vmap(lambda s: legal_moves(space, s, g, safety_radius, refused, flown))(beams.pose)  # [B, A]
         valid = ok & (beams.value > -jnp.inf)[:, None]
         if first_ok is not None:  # moves from the start pose known to be impossible (e.g. refused before)
             valid = valid & ((t > 0) | first_ok[None, :])
@@ -543,7 +543,10 @@ class PlanState:
       first_ok: ``[A]`` bool, moves allowed from the current pose (False for moves the simulator refused
         there); all True by default.
       refused: ``[M, 2, 3]`` (start, end) positions of moves the simulator refused before (NaN rows empty;
-        `actions.known_refused`): invalid at every step of the search, in both directions. None: none.
+        `actions.known_move`): invalid at every step of the search, in both directions. None: none.
+      flown: ``[M, 2, 3]`` (start, end) positions of moves the agent has flown (NaN rows empty): valid at every
+        step of the search, in both directions, whatever the imagined occupancy (`actions.legal_moves`).
+        None: none.
       map: `occupancy.MapState` (with ``config.occupancy``), else None.
       params, opt_state: occupancy parameters and optimizer state (learned backend / online training).
       loss: float32, the last online training loss (0 without training).
@@ -555,6 +558,7 @@ class PlanState:
     horizon: jax.Array
     first_ok: jax.Array = None
     refused: jax.Array = None
+    flown: jax.Array = None
     map: Any = None
     params: Any = None
     opt_state: Any = None
@@ -562,7 +566,7 @@ class PlanState:
 
     @classmethod
     def create(cls, config: PlannerConfig, gaussians, pose, n_beams=None, horizon=None, *, first_ok=None,
-               refused=None, map=None, params=None, opt_state=None) -> "PlanState":
+               refused=None, flown=None, map=None, params=None, opt_state=None) -> "PlanState":
         nb = config.max_beams if n_beams is None else n_beams
         nh = config.max_horizon if horizon is None else horizon
         for v, hi, what in ((nb, config.max_beams, "n_beams"), (nh, config.max_horizon, "horizon")):
@@ -578,13 +582,20 @@ class PlanState:
         ok = jnp.ones((n_act,), bool) if first_ok is None else jnp.asarray(first_ok, bool)
         if ok.shape != (n_act,):
             raise ValueError(f"first_ok must have shape [{n_act}], got {ok.shape}")
-        if refused is not None:
-            refused = jnp.asarray(refused, jnp.float32)
-            if refused.ndim != 3 or refused.shape[1:] != (2, 3):
-                raise ValueError(f"refused must have shape [M, 2, 3], got {refused.shape}")
+        refused, flown = (_move_memory(m, what) for m, what in ((refused, "refused"), (flown, "flown")))
         return cls(gaussians=gaussians, pose=pose, n_beams=jnp.asarray(nb, jnp.int32),
-                   horizon=jnp.asarray(nh, jnp.int32), first_ok=ok, refused=refused, map=map, params=params,
-                   opt_state=opt_state, loss=jnp.float32(0.0))
+                   horizon=jnp.asarray(nh, jnp.int32), first_ok=ok, refused=refused, flown=flown, map=map,
+                   params=params, opt_state=opt_state, loss=jnp.float32(0.0))
+
+
+def _move_memory(memory, what: str):
+    """A ``[M, 2, 3]`` float32 move memory (or None), checked."""
+    if memory is None:
+        return None
+    memory = jnp.asarray(memory, jnp.float32)
+    if memory.ndim != 3 or memory.shape[1:] != (2, 3):
+        raise ValueError(f"{what} must have shape [M, 2, 3], got {memory.shape}")
+    return memory
 
 
 def refresh_occupancy(config: PlannerConfig, state: PlanState, key) -> PlanState:
@@ -665,6 +676,7 @@ def make_plan_step(config: PlannerConfig):
                        max_beams=config.max_beams, max_horizon=config.max_horizon, mode=config.mode,
                        render_batch=config.render_batch, render_options=_options(config.render_options),
                        view_cache=config.view_cache, first_ok=state.first_ok, refused=state.refused,
+                       flown=state.flown,
                        fade=config.fade, discount=jnp.float32(config.discount))
         return state, plan
 

@@ -32,11 +32,12 @@ def check_policy(policy: str) -> str:
     return policy
 
 
-def random_action(space, pose, g, safety_radius, key, allowed=None, refused=None) -> jax.Array:
+def random_action(space, pose, g, safety_radius, key, allowed=None, refused=None, flown=None) -> jax.Array:
     """A uniformly drawn valid action (int32), or ``NO_ACTION`` when no move is valid.
     ``allowed: [A]`` bool further restricts the moves (e.g. not those refused at this pose); ``refused:
-    [M, 2, 3]`` moves the simulator refused before (`legal_moves`)."""
-    _, ok = legal_moves(space, pose, g, safety_radius, refused)
+    [M, 2, 3]`` moves the simulator refused before, ``flown: [M, 2, 3]`` moves the agent has flown
+    (`legal_moves`)."""
+    _, ok = legal_moves(space, pose, g, safety_radius, refused, flown)
     ok = ok if allowed is None else ok & allowed
     score = jnp.where(ok, jax.random.uniform(key, ok.shape), -1.0)
     return jnp.where(jnp.any(ok), jnp.argmax(score), NO_ACTION).astype(jnp.int32)
@@ -67,17 +68,17 @@ def frontier_mask(n_free, n_surface, neighbours) -> jax.Array:
 
 
 def frontier_action(space, pose, g, safety_radius, proxies, n_free, n_surface, neighbours, target, abandoned,
-                    fallback_key, allowed=None, refused=None) -> tuple[jax.Array, jax.Array, jax.Array]:
+                    fallback_key, allowed=None, refused=None, flown=None) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Next move towards a frontier proxy: (action int32 or ``NO_ACTION``, target index, abandoned ``[N]``).
 
     Each move maximises ``score(p') = -|p' - target| + w * cell * cos(view', target - p')`` over the valid
     moves: approach first, then turn to face the target. The agent keeps its target (``target``, -1 = none)
     while it is a frontier and some move still scores better than the current pose; a target it can no longer
     improve on is abandoned (``abandoned``, never chosen again) and the nearest other frontier proxy at least
-    one cell away becomes the target. With no frontier left, a random valid move. ``allowed`` and
-    ``refused`` as in `random_action`.
+    one cell away becomes the target. With no frontier left, a random valid move. ``allowed``, ``refused``
+    and ``flown`` as in `random_action`.
     """
-    nxt, ok = legal_moves(space, pose, g, safety_radius, refused)
+    nxt, ok = legal_moves(space, pose, g, safety_radius, refused, flown)
     ok = ok if allowed is None else ok & allowed
     here = space.position(pose)
     cell = jnp.min(getattr(space, "cell_size", jnp.ones(3)))
@@ -103,5 +104,5 @@ def frontier_action(space, pose, g, safety_radius, proxies, n_free, n_surface, n
     t_new = jnp.where((t_old >= 0) & ~stuck, t_old, nearest(front & ~abandoned))
     s = jnp.where(ok, scores(t_new)[1:], -jnp.inf)
     act = jnp.where(jnp.any(ok), jnp.argmax(s), NO_ACTION).astype(jnp.int32)
-    rand = random_action(space, pose, g, safety_radius, fallback_key, allowed, refused)
+    rand = random_action(space, pose, g, safety_radius, fallback_key, allowed, refused, flown)
     return jnp.where(t_new >= 0, act, rand), t_new, abandoned

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from magijax.actions import (DRONE_ACTIONS, DronePose, drone_grid, legal_moves, scene_action_space,
+from magijax.actions import (DRONE_ACTIONS, DronePose, drone_grid, empty_moves, legal_moves, scene_action_space,
                              segment_blocked, wheeled)
 from magijax.camera import c2w_from_angles
 from magijax.scene import ELEVATIONS_DEG
@@ -130,6 +130,30 @@ def test_segment_blocked_distances():
     assert not bool(segment_blocked(near, jnp.ones(1, bool), p0, p0, 0.5))
     assert not bool(segment_blocked(near, jnp.ones(1, bool), p0, -p1, 0.5))
     assert bool(segment_blocked(near, jnp.ones(1, bool), p0, p1, 0.5))
+
+
+def test_flown_moves_stay_valid_in_a_passage_the_imagined_map_has_narrowed():
+    """The cage: the agent flew x = -2 -> +2, then the map put obstacles 0.4 m beside the middle of that
+    segment (inside the 0.5 m safety radius), so the way back is blocked; remembered as flown, it is
+    valid again in both directions, and only that move."""
+    flank = np.array([[0.0, -1.6, 1.0], [0.0, -2.4, 1.0], [0.0, -2.0, 1.4]])  # x = 0, beside the path
+    g = _G(flank, np.full(len(flank), 0.9))
+    here, there = SPACE.state((2, 1, 0, 2, 0)), SPACE.state((1, 1, 0, 2, 0))  # x = +2 / -2, y = -2, z = 1
+    p_here, p_there = np.asarray(SPACE.position(here)), np.asarray(SPACE.position(there))
+    np.testing.assert_allclose(p_here - p_there, [4.0, 0.0, 0.0])
+    flown = empty_moves(4)
+    flown[2] = [p_there, p_here]  # as flown, the reverse of the way back
+    _, plain = legal_moves(SPACE, here, g, 0.5)
+    _, valid = legal_moves(SPACE, here, g, 0.5, flown=flown)
+    assert not bool(plain[1])  # -x, the way back, is blocked by the flanking obstacles
+    want = np.asarray(plain).copy()
+    want[1] = True
+    np.testing.assert_array_equal(valid, want)
+    _, valid_there = legal_moves(SPACE, there, g, 0.5, flown=flown)  # and forwards from the other end
+    assert bool(valid_there[0]) and not bool(legal_moves(SPACE, there, g, 0.5)[1][0])
+    # a move the simulator refused stays invalid even if it were also remembered as flown
+    _, both = legal_moves(SPACE, here, g, 0.5, refused=flown, flown=flown)
+    assert not bool(both[1])
 
 
 def test_wall_blocks_moves_through_it():

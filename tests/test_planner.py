@@ -373,16 +373,16 @@ def test_discount_equals_exhaustive_search_over_the_discounted_sum():
         search(discount=0.0)
 
 
-def test_known_refused_matches_either_direction_only():
-    from magijax.actions import empty_refused, known_refused
+def test_known_move_matches_either_direction_only():
+    from magijax.actions import empty_moves, known_move
 
-    mem = empty_refused(3)
+    mem = empty_moves(3)
     mem[0] = [[0.0, 0.0, 1.0], [2.0, 0.0, 1.0]]
     p0 = np.array([[0.0, 0.0, 1.0], [2.0, 0.0, 1.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0]], np.float32)
     p1 = np.array([[2.0, 0.0, 1.0], [0.0, 0.0, 1.0], [0.0, 2.0, 1.0], [2.001, 0.0, 1.0]], np.float32)
-    got = np.asarray(known_refused(jnp.asarray(p0), jnp.asarray(p1), jnp.asarray(mem)))
+    got = np.asarray(known_move(jnp.asarray(p0), jnp.asarray(p1), jnp.asarray(mem)))
     np.testing.assert_array_equal(got, [True, True, False, True])  # 1e-3 m is within 1e-3 of the 2 m move
-    assert not np.asarray(known_refused(jnp.asarray(p0), jnp.asarray(p1), jnp.asarray(empty_refused(2)))).any()
+    assert not np.asarray(known_move(jnp.asarray(p0), jnp.asarray(p1), jnp.asarray(empty_moves(2)))).any()
 
 
 def test_fade_option_equals_exhaustive_search_with_the_same_update():
