@@ -86,6 +86,9 @@ class ExploreConfig:
         gamma^t; 1 is the paper's plain sum.
       unseen_opacity: opacity of the never-seen proxies, a thin fog that is never an obstacle
         (`PlannerConfig.unseen_opacity`), so a move's gain counts the never-seen space it would look into.
+      fog: "unseen" (the fog over never-seen proxies only) or "unknown" (also over seen proxies with no
+        carving evidence that the model does not call occupied: space every view had behind a surface);
+        `PlannerConfig.fog`.
         0 is the authors' rule (never-seen proxies are not Gaussians); then the imagined map holds only what
         the views covered, a 10-step plan is worth little more than its first 2-3 moves and magician starts
         slowly (docs/exploration.md).
@@ -115,6 +118,7 @@ class ExploreConfig:
     discount: float = 1.0
     trust_carving: bool = True
     unseen_opacity: float = 0.15
+    fog: str = "unseen"
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -202,7 +206,7 @@ def _build(scene: Scene, cfg: ExploreConfig, policy: str, seed: int):
     plan_cfg = PlannerConfig(cam=cam_plan, space=space, d_th=d_th, tolerance=tolerance, safety_radius=safety,
                              max_beams=nb, max_horizon=nh, mode=cfg.mode, fade=cfg.plan_fade,
                              discount=cfg.discount, trust_carving=cfg.trust_carving,
-                             unseen_opacity=cfg.unseen_opacity)
+                             unseen_opacity=cfg.unseen_opacity, fog=cfg.fog)
     neighbours = jnp.asarray(proxy_neighbours(proxies))
     proxies_j = jnp.asarray(proxies)
 

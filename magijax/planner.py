@@ -61,6 +61,7 @@ from .gain import coverage_gain, mark_observed, visibility
 from .splat import render
 
 NO_ACTION = -1  # action / back-pointer record of a step that made no move
+FOGS = ("unseen", "unknown")  # where PlannerConfig.unseen_opacity's fog lies
 
 
 @struct.dataclass
@@ -507,6 +508,10 @@ class PlannerConfig:
         in [0, 0.5] so they are never obstacles; their novelty is untouched (1 until a real view marks
         them). A thin fog over space no view has covered, so a move's gain counts what it would reveal there.
         0 (the default) is the authors' code: never-seen proxies are not Gaussians.
+      fog: where the ``unseen_opacity`` fog lies. "unseen" (the default): over the never-seen proxies.
+        "unknown": also over the seen proxies with no evidence (never carved free, never seen as surface:
+        every view so far had them behind a surface) that the backend does not call occupied, so space
+        hidden behind what has been seen counts as something to reveal, as never-seen space does.
       occupancy_budget: proxies whose occupancy is recomputed per step (None: all of them). With a budget
         the step recomputes the ``occupancy_budget`` proxies seen since their last query first (stalest
         first), then the stalest others; the rest keep their opacity. See `refresh_occupancy`.
@@ -527,6 +532,7 @@ class PlannerConfig:
     discount: float = 1.0
     trust_carving: bool = False
     unseen_opacity: float = 0.0
+    fog: str = "unseen"
     occupancy: Any = None
     online_train: Any = None
     occupancy_budget: int | None = None
@@ -610,11 +616,14 @@ def refresh_occupancy(config: PlannerConfig, state: PlanState, key) -> PlanState
     records when. Without a budget every proxy is recomputed each step. With ``config.trust_carving`` the
     proxies carved free (and never observed as surface) then get opacity 0, every step. With
     ``config.unseen_opacity = a > 0`` the never-seen proxies get opacity ``a`` (a fog, never an obstacle)
-    and seen proxies not yet queried get 0.
+    and seen proxies not yet queried get 0; with ``config.fog = "unknown"`` every proxy with no carving
+    evidence (``n_free == n_surface == 0``) gets at least ``a``.
     """
     if not 0.0 <= float(config.unseen_opacity) <= OCCUPIED_OPACITY:
         raise ValueError(f"unseen_opacity must lie in [0, {OCCUPIED_OPACITY}] (above it the fog would be an "
                          f"obstacle), got {config.unseen_opacity}")
+    if config.fog not in FOGS:
+        raise ValueError(f"fog must be one of {', '.join(FOGS)}, got {config.fog!r}")
     params, opt_state, loss = state.params, state.opt_state, jnp.float32(0.0)
     if config.online_train is not None:
         params, opt_state, loss = config.online_train(params, opt_state, state.map, state.gaussians.means, key)
@@ -643,8 +652,11 @@ def refresh_occupancy(config: PlannerConfig, state: PlanState, key) -> PlanState
             label, known = carving_labels(m.n_free, m.n_surface)
             g = g.replace(opacity=jnp.where(known & (label == 0.0), 0.0, g.opacity))
         if config.unseen_opacity:  # fog over never-seen space; seen but not yet queried: no Gaussian
-            op = jnp.where(m.queried_at > 0, g.opacity, 0.0)
-            g = g.replace(opacity=jnp.where(seen, op, jnp.float32(config.unseen_opacity)))
+            a = jnp.float32(config.unseen_opacity)
+            op = jnp.where(seen, jnp.where(m.queried_at > 0, g.opacity, 0.0), a)
+            if config.fog == "unknown":  # and over space every view had behind a surface
+                op = jnp.where((m.n_free == 0) & (m.n_surface == 0), jnp.maximum(op, a), op)
+            g = g.replace(opacity=op)
     return state.replace(gaussians=g, map=m, params=params, opt_state=opt_state, loss=loss)
 
 

@@ -192,3 +192,37 @@ def test_unseen_opacity_is_a_fog_over_never_seen_space_and_never_an_obstacle():
     for bad in (-0.1, 0.6):
         with pytest.raises(ValueError, match="unseen_opacity"):
             refresh_occupancy(dataclasses.replace(c, unseen_opacity=bad), state, jax.random.PRNGKey(0))
+
+
+def test_unknown_fog_also_covers_space_hidden_behind_the_seen_surface():
+    """fog = "unknown": the seen proxies behind the wall (no carving evidence; float64 brute force against
+    the 6 m wall and the 0.5 m tolerance) get at least the fog's 0.2, where "unseen" leaves them to the
+    backend (0 below occupancy 0.5); carved-free, surface and never-seen proxies are as under "unseen"."""
+    cfg, state, _, _, proxies = setup()
+    prob = np.where(np.arange(300) % 2 == 0, 0.9, 0.3).astype(np.float32)
+    state = state.replace(params={"prob": jnp.asarray(prob)})
+    z, u, v, inside = frustum_float64(proxies)
+    clear = ~((np.abs(u - np.round(u)) < 1e-3) | (np.abs(v - np.round(v)) < 1e-3)
+              | (np.abs(np.abs(z - 6.0) - 0.5) < 1e-3))
+    free, hidden = inside & (z < 5.5), inside & (z > 6.5)
+    surface = inside & ~free & ~hidden
+    from magijax.planner import refresh_occupancy
+
+    c = dataclasses.replace(cfg, occupancy=OccupancyBackend("oracle"), online_train=None, trust_carving=True,
+                            unseen_opacity=0.2)
+    m = state.map
+    n_free, n_surf = np.asarray(m.n_free), np.asarray(m.n_surface)
+    np.testing.assert_array_equal((n_free > 0)[clear], free[clear])
+    np.testing.assert_array_equal((n_surf > 0)[clear], surface[clear])
+    assert min(free[clear].sum(), hidden[clear].sum(), surface[clear].sum(), (~inside)[clear].sum()) >= 3
+    occupied = np.where(prob > 0.5, prob, 0.0)
+    unseen = np.asarray(refresh_occupancy(c, state, jax.random.PRNGKey(0)).gaussians.opacity)
+    unknown = np.asarray(refresh_occupancy(dataclasses.replace(c, fog="unknown"), state,
+                                           jax.random.PRNGKey(0)).gaussians.opacity)
+    want_unseen = np.where(~inside, 0.2, np.where(free, 0.0, occupied))
+    want_unknown = np.where(hidden, np.maximum(occupied, 0.2), want_unseen)
+    np.testing.assert_allclose(unseen[clear], want_unseen[clear], atol=1e-6)
+    np.testing.assert_allclose(unknown[clear], want_unknown[clear], atol=1e-6)
+    assert (hidden[clear] & (prob[clear] < 0.5)).sum() >= 2  # some hidden proxies do change
+    with pytest.raises(ValueError, match="fog"):
+        refresh_occupancy(dataclasses.replace(c, fog="everywhere"), state, jax.random.PRNGKey(0))
