@@ -118,7 +118,7 @@ class ExploreConfig:
     discount: float = 1.0
     trust_carving: bool = True
     unseen_opacity: float = 0.15
-    fog: str = "unseen"
+    fog: str = "unknown"
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
