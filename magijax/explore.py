@@ -11,7 +11,8 @@ Each step t = 0 .. steps:
    every N_f steps (occupancy refresh -> Gaussian opacities -> beam search) and execute its first N_f moves;
 5. execute it. The simulator refuses a move whose segment meets the true mesh (`sensor.segment_hits_mesh`,
    with a margin of half the ground clearance): the agent stays, the step still counts, the refusal is
-   counted, and a beam-search policy replans at once.
+   counted, and a beam-search policy replans at once. Refused moves are invalid for every policy from then
+   on, and moves the agent flew are valid from then on whatever the imagined map predicts beside them.
 
 ``coverage[t]`` is the coverage after the capture at step t, so an episode of ``steps`` moves has ``steps + 1``
 values and its AUC (`metrics.auc`) is the trapezoid over them divided by ``steps``.
