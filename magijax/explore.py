@@ -87,12 +87,12 @@ class ExploreConfig:
         gamma^t; 1 is the paper's plain sum.
       unseen_opacity: opacity of the never-seen proxies, a thin fog that is never an obstacle
         (`PlannerConfig.unseen_opacity`), so a move's gain counts the never-seen space it would look into.
-      fog: "unseen" (the fog over never-seen proxies only) or "unknown" (also over seen proxies with no
-        carving evidence that the model does not call occupied: space every view had behind a surface);
-        `PlannerConfig.fog`.
         0 is the authors' rule (never-seen proxies are not Gaussians); then the imagined map holds only what
         the views covered, a 10-step plan is worth little more than its first 2-3 moves and magician starts
         slowly (docs/exploration.md).
+      fog: "unseen" (the fog over never-seen proxies only) or "unknown" (also over seen proxies with no
+        carving evidence that the model does not call occupied: space every view had behind a surface);
+        `PlannerConfig.fog`.
     """
 
     plan_height: int = 64

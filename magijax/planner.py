@@ -648,14 +648,14 @@ def refresh_occupancy(config: PlannerConfig, state: PlanState, key) -> PlanState
             g = g.replace(opacity=g.opacity.at[rows].set(opacity_from_occupancy(prob)))
             m = m.replace(queried_at=m.queried_at.at[rows].set(jnp.where(seen[rows], m.camera_count,
                                                                         m.queried_at[rows])))
+        label, known = carving_labels(m.n_free, m.n_surface)  # known: carved free or seen as surface
         if config.trust_carving:  # what the sensor saw through is empty, whatever the backend says
-            label, known = carving_labels(m.n_free, m.n_surface)
             g = g.replace(opacity=jnp.where(known & (label == 0.0), 0.0, g.opacity))
         if config.unseen_opacity:  # fog over never-seen space; seen but not yet queried: no Gaussian
             a = jnp.float32(config.unseen_opacity)
             op = jnp.where(seen, jnp.where(m.queried_at > 0, g.opacity, 0.0), a)
             if config.fog == "unknown":  # and over space every view had behind a surface
-                op = jnp.where((m.n_free == 0) & (m.n_surface == 0), jnp.maximum(op, a), op)
+                op = jnp.where(known, op, jnp.maximum(op, a))
             g = g.replace(opacity=op)
     return state.replace(gaussians=g, map=m, params=params, opt_state=opt_state, loss=loss)
 
