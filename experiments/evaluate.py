@@ -1,8 +1,10 @@
 """Compare the four policies on dev scenes x start poses (AUC and final coverage), resumably.
 
     python experiments/evaluate.py --out runs/eval [--scenes castle_60m,...] [--starts 0,1,2] [--steps 100]
-                                   [--policies magician,greedy,random,frontier] [--preset cpu] [--nb 10 --nd 10]
-                                   [--workers 2] [--set plan_fade=true ...]
+                                   [--policies magician,greedy,random,frontier] [--preset cpu] [--rules authors]
+                                   [--nb 10 --nd 10] [--fog 0 ...] [--workers 2]
+
+Every ExploreConfig field is a flag (`magijax.config.add_arguments`, the same flags as `magijax explore`).
 
 Each episode writes OUT/<scene>/<policy>_start<k>.json (its metrics.json) as soon as it ends; a rerun skips
 episodes already written, so an interrupted evaluation loses at most the episode in flight. Episodes run in
@@ -25,9 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-DEV_SCENES = ("castle_60m", "bullring_arena", "gothic_cathedral", "arras_belfry", "vizdoom_my_way_home",
-              "openarena_oa_dm4")
-POLICIES = ("magician", "greedy", "random", "frontier")
+from magijax.config import add_arguments, config_from, enable_compilation_cache
+from magijax.policies import POLICIES
+from magijax.scene import SPLITS
 
 
 def run(args) -> None:
@@ -46,10 +48,8 @@ def run(args) -> None:
             continue  # another worker has done it or has it
         scene = scenes.setdefault(s, load_scene(s))
         t = time.perf_counter()
-        overrides = {k_: v for k_, v in (("n_beams", args.nb), ("horizon", args.nd), ("replan_every", args.nf),
-                                         ("occupancy", args.occupancy)) if v is not None}
-        overrides.update(args.set)
-        ep = explore(scene, p, steps=args.steps, seed=k, start=k, preset=args.preset, **overrides)
+        ep = explore(scene, p, steps=args.steps, seed=k, start=k, config=args.config)
+        ep.preset, ep.rules = args.preset, args.rules
         path = out / s / f"{p}_start{k}.json"
         path.parent.mkdir(parents=True, exist_ok=True)
         m = ep.metrics()
@@ -155,37 +155,26 @@ def table(args) -> str:
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="runs/eval")
-    ap.add_argument("--scenes", default=",".join(DEV_SCENES))
+    ap.add_argument("--scenes", default=",".join(SPLITS["dev"]), help="comma-separated (default: the dev split)")
     ap.add_argument("--policies", default=",".join(POLICIES))
     ap.add_argument("--starts", default="0,1,2")
     ap.add_argument("--steps", type=int, default=100)
-    ap.add_argument("--preset", default="cpu")
-    ap.add_argument("--nb", type=int, default=None)
-    ap.add_argument("--nd", type=int, default=None)
-    ap.add_argument("--nf", type=int, default=None)
-    ap.add_argument("--occupancy", default=None)
-    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                    help="override an ExploreConfig field (JSON value), e.g. --set plan_fade=true")
     ap.add_argument("--table-only", action="store_true")
     ap.add_argument("--workers", type=int, default=1, help="parallel pinned single-threaded processes")
     ap.add_argument("--shard", type=int, default=None, help=argparse.SUPPRESS)
+    add_arguments(ap)
     args = ap.parse_args()
+    try:
+        args.config = config_from(args)
+    except ValueError as e:
+        ap.error(str(e))
     args.scenes = [s for s in args.scenes.split(",") if s]
     args.policies = [p for p in args.policies.split(",") if p]
     args.starts = [int(k) for k in args.starts.split(",") if k]
-    sets = {}
-    for item in args.set:
-        key, sep, value = item.partition("=")
-        if not sep:
-            ap.error(f"--set needs FIELD=VALUE, got {item!r}")
-        try:
-            sets[key] = json.loads(value)
-        except json.JSONDecodeError:
-            sets[key] = value
-    args.set = sets
     if args.workers < 1:
         ap.error("--workers must be >= 1")
     if not args.table_only:
+        enable_compilation_cache()
         if args.workers > 1 and args.shard is None:
             run_workers(args)
         else:

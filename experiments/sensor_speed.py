@@ -15,7 +15,9 @@ import time
 import jax
 import numpy as np
 
-from magijax import Camera, capture_depth, load_scene, look_at, surface_samples
+from magijax import Camera, capture_depth, load_scene
+from magijax.camera import look_at
+from magijax.metrics import surface_samples
 
 
 def best_time(fn, repeats):

@@ -131,7 +131,6 @@ def bench_planner(args) -> list[dict]:
     print(f"setting: scene {scene.name} (S = {S:.1f} m, grid {list(space.shape)}), {g.n} Gaussians, "
           f"{cam.height} x {cam.width}, N_b = {n_beams}, N_d = {horizon}, mode {mode}, "
           f"A = {space.n_actions}, start {scene.start_indices[a['start']].tolist()}")
-    key = jax.random.key(0)
     rows, plans = [], {}
     for name, cache in (("compiled plan_step, view cache (default)", True),
                         ("compiled plan_step, view_cache=False", False)):
@@ -140,10 +139,10 @@ def bench_planner(args) -> list[dict]:
         state = PlanState.create(config, g, start)
         l0 = load()
         t = time.perf_counter()
-        compiled = jax.jit(make_plan_step(config)).lower(state, key).compile()
+        compiled = jax.jit(make_plan_step(config)).lower(state).compile()
         compile_s = time.perf_counter() - t
-        _, plan = jax.block_until_ready(compiled(state, key))  # warm-up
-        best, med, cpu = timed(lambda: jax.block_until_ready(compiled(state, key)), a["planner_repeats"])
+        plan = jax.block_until_ready(compiled(state))  # warm-up
+        best, med, cpu = timed(lambda: jax.block_until_ready(compiled(state)), a["planner_repeats"])
         plans[cache] = plan
         rows.append(dict(search=name, compile_s=compile_s, best_s=best, median_s=med, cpu_s=cpu,
                          views=int(plan.n_views), load=f"{l0} / {load()}"))

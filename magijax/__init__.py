@@ -1,30 +1,43 @@
 """magijax: MAGICIAN active mapping in pure, jit-compiled JAX.
 
-The public API (DESIGN.md). Work lives in the submodules; this file only re-exports.
+The public API of DESIGN.md and the few types a user needs; everything else stays importable from its module
+(`magijax.planner`, `magijax.imagine`, `magijax.config`, ...). Names load on first use (PEP 562), so importing
+one submodule (say `magijax.actions`, pure JAX) does not pull in the others (`magijax.scene` needs trimesh).
 Pipeline: sensor -> map -> occupancy -> Gaussians -> render / gain -> plan -> act.
 """
 
-from .actions import ActionSpace, DronePose, WheeledPose, drone_grid, legal_moves, scene_action_space, wheeled
-from .camera import Camera, c2w_from_angles, look_at
-from .explore import PRESETS, Episode, ExploreConfig, explore
-from .gain import coverage_gain, mark_observed
-from .gaussians import Gaussians, opacity_from_occupancy, radii_from_knn, sample_proxies
-from .metrics import CoverageTracker, auc, completeness, surface_samples
-from .occupancy import MapState, init_map, load_backend, update_map
-from .planner import Plan, PlannerConfig, PlanState, beam_search, make_plan_step, refresh_occupancy
-from .scene import Scene, load_scene
-from .sensor import backproject, capture_depth
-from .splat import Render, RenderStats, render, render_stats
+import importlib
 
-__all__ = [
-    "Camera", "c2w_from_angles", "look_at",
-    "Scene", "load_scene",
-    "capture_depth", "backproject",
-    "CoverageTracker", "surface_samples", "auc", "completeness",
-    "Gaussians", "sample_proxies", "radii_from_knn", "opacity_from_occupancy",
-    "Render", "RenderStats", "render", "render_stats", "coverage_gain", "mark_observed",
-    "ActionSpace", "DronePose", "WheeledPose", "drone_grid", "wheeled", "legal_moves", "scene_action_space",
-    "Plan", "PlannerConfig", "PlanState", "beam_search", "make_plan_step", "refresh_occupancy",
-    "MapState", "init_map", "update_map", "load_backend",
-    "Episode", "ExploreConfig", "PRESETS", "explore",
-]
+_EXPORTS = {
+    "Camera": "camera",
+    "Scene": "scene", "load_scene": "scene",
+    "capture_depth": "sensor", "backproject": "sensor",
+    "CoverageTracker": "metrics",
+    "Gaussians": "gaussians",
+    "Render": "splat", "render": "splat",
+    "coverage_gain": "gain", "mark_observed": "gain",
+    "ActionSpace": "actions", "drone_grid": "actions", "wheeled": "actions",
+    "Plan": "planner", "beam_search": "planner",
+    "ExploreConfig": "config",
+    "Episode": "explore", "explore": "explore",
+}
+
+__all__ = list(_EXPORTS)
+
+
+def __getattr__(name):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+    else:
+        try:
+            value = importlib.import_module(f".{name}", __name__)
+        except ModuleNotFoundError as e:
+            if e.name != f"{__name__}.{name}":
+                raise  # a submodule's own missing dependency
+            raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

@@ -33,9 +33,24 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from .scene import ELEVATIONS_DEG, N_AZIMUTH
+from .gaussians import OCCUPIED
 
-OCCUPIED_OPACITY = 0.5  # an imagined Gaussian with opacity above this counts as an obstacle
+# The drone pose grid (PAPER.md): elevation steps, azimuth steps over 360 deg, and the grid derived from the
+# scene scale S when a scene's settings do not give one (`grid_shape`; `scene.derive_settings` uses it too).
+ELEVATIONS_DEG = (-60.0, -30.0, 0.0, 30.0, 60.0)
+N_AZIMUTH = 10
+CELLS_PER_S = {"outdoor": 4.0, "indoor": 10.0}  # derived grid cells of about S / 4 (outdoor) or S / 10 (indoor)
+MAX_CELLS_PER_AXIS = 16
+
+
+def grid_shape(extent, scale: float, kind: str = "outdoor") -> tuple[int, int, int]:
+    """(nx, ny, nz) cells of a pose grid over a camera box of ``extent [3]`` metres, derived from the scene
+    scale S = ``scale``: cells of about ``S / CELLS_PER_S[kind]``, between 1 and `MAX_CELLS_PER_AXIS` per axis."""
+    cell = float(scale) / CELLS_PER_S[kind]
+    return tuple(int(np.clip(round(e / cell), 1, MAX_CELLS_PER_AXIS)) for e in np.asarray(extent, np.float64))
+
+
+NO_ACTION = -1  # the action recorded for a step that made no move (no valid move, or after a plan's end)
 
 # Drone moves, in this order; the planner's action index a means DRONE_ACTIONS[a].
 DRONE_ACTIONS = ("+x", "-x", "+y", "-y", "+z", "-z", "+elev", "-elev", "+azim", "-azim")
@@ -46,9 +61,6 @@ _DRONE_DELTAS = np.array([[1, 0, 0, 0, 0], [-1, 0, 0, 0, 0],
                           [0, 0, 0, 0, 1], [0, 0, 0, 0, -1]], np.int32)
 
 WHEELED_ACTIONS = ("forward", "left", "right")
-
-MAX_CELLS_PER_AXIS = 16   # same cap as scene.derive_settings
-CELLS_PER_S = 4.0         # drone grid derived from S: cells of about S / 4 (outdoor default of scene.py)
 
 
 def rotation_table(elevations_deg, azimuths_deg) -> np.ndarray:
@@ -209,14 +221,15 @@ def drone_grid(box_min, box_max, shape: Sequence[int] | None = None, scale: floa
 
     ``shape`` = (nx, ny, nz) cells per axis, as in a scene's settings (`Scene.grid_shape`). Without it the
     grid is derived from the scene scale S (``scale``; default: the mean extent of the camera box): cells of
-    about S / 4, at most 16 per axis, as `scene.derive_settings` does for outdoor scenes.
+    about S / 4, at most 16 per axis (`grid_shape`, kind "outdoor"), as `scene.derive_settings` does for
+    outdoor scenes.
     """
     lo, hi = _box(box_min, box_max)
     if shape is None:
         s = float(np.mean(hi - lo)) if scale is None else float(scale)
         if not s > 0:
             raise ValueError(f"scale S must be positive, got {scale}")
-        shape = [int(np.clip(round(e / (s / CELLS_PER_S)), 1, MAX_CELLS_PER_AXIS)) for e in hi - lo]
+        shape = grid_shape(hi - lo, s)
     shape = tuple(int(n) for n in shape)
     if len(shape) != 3 or any(n < 1 for n in shape):
         raise ValueError(f"drone grid shape must be 3 positive integers, got {shape}")
@@ -424,7 +437,7 @@ def legal_moves(space: ActionSpace, state, g, safety_radius, refused=None, flown
     nxt, ok = space.successors(state)
     p0 = space.position(state)
     p1 = space.position(nxt)  # [A, 3]
-    occupied = g.opacity > OCCUPIED_OPACITY
+    occupied = g.opacity > OCCUPIED
     blocked = jax.vmap(lambda q: segment_blocked(g.means, occupied, p0, q, safety_radius))(p1)
     if flown is not None:
         blocked = blocked & ~known_move(p0, p1, jnp.asarray(flown, jnp.float32))

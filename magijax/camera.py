@@ -19,6 +19,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+NEAR = 0.05  # metres: the near plane of every projection (renderer, novelty marking, carving)
+
 
 @struct.dataclass
 class Camera:
@@ -151,6 +153,22 @@ def project(cam: Camera, points_cam) -> tuple[jax.Array, jax.Array]:
     u = cam.fx * p[..., 0] / zs + cam.cx
     v = cam.fy * p[..., 1] / zs + cam.cy
     return jnp.stack([u, v], axis=-1), z
+
+
+def nearest_pixel(cam: Camera, c2w, points, near: float = NEAR):
+    """Each point's nearest pixel in the view ``c2w [4, 4]``: the pixel whose cell contains its projection.
+
+    Returns (row ``[N]`` int32, col ``[N]`` int32, z ``[N]`` camera z-depth, inside ``[N]`` bool). ``inside``:
+    in front of the near plane (z > ``near``) and projecting into the image; row and col are clipped into
+    the image, so they index a depth map safely whether or not the point is inside. The floor is taken of
+    clipped coordinates, so the int32 cast never overflows for points far off-axis.
+    """
+    uv, z = project(cam, world_to_camera(c2w, points))
+    h, w = cam.height, cam.width
+    col = jnp.floor(jnp.clip(uv[..., 0], -1.0, w)).astype(jnp.int32)
+    row = jnp.floor(jnp.clip(uv[..., 1], -1.0, h)).astype(jnp.int32)
+    inside = (z > near) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
+    return jnp.clip(row, 0, h - 1), jnp.clip(col, 0, w - 1), z, inside
 
 
 def unproject(cam: Camera, uv, depth) -> jax.Array:

@@ -83,18 +83,20 @@ def cmd_capture(args) -> int:
 
 
 def cmd_explore(args) -> int:
+    from .config import config_from, enable_compilation_cache
     from .explore import explore
     from .metrics import surface_samples
     from .report import plot_coverage, plot_trajectory, write_metrics, write_nerfstudio, write_point_cloud
     from .scene import load_scene
 
+    config = config_from(args)
     scene = load_scene(args.scene, scenes_dir=args.scenes_dir)
     out = Path(args.out) if args.out else Path("runs") / f"{scene.name}_{args.policy}_seed{args.seed}"
     out.mkdir(parents=True, exist_ok=True)
-    overrides = {k: v for k, v in (("n_beams", args.nb), ("horizon", args.nd), ("replan_every", args.nf),
-                                   ("occupancy", args.occupancy)) if v is not None}
-    ep = explore(scene, args.policy, steps=args.steps, seed=args.seed, start=args.start, preset=args.preset,
-                 progress=not args.quiet, keep_frames=args.export == "nerfstudio", **overrides)
+    enable_compilation_cache(args.compile_cache)
+    ep = explore(scene, args.policy, steps=args.steps, seed=args.seed, start=args.start, config=config,
+                 progress=not args.quiet, keep_frames=args.export == "nerfstudio")
+    ep.preset, ep.rules = args.preset, args.rules
     write_metrics(out / "metrics.json", ep.metrics())
     title = f"{scene.name}, {args.policy}, seed {args.seed}"
     plot_coverage(out / "coverage.png", ep.coverage, ep.auc, title)
@@ -115,6 +117,9 @@ def cmd_explore(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .config import add_arguments
+    from .policies import POLICIES
+
     p = argparse.ArgumentParser(prog="magijax", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="command", required=True)
@@ -126,18 +131,17 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("explore", parents=[common], help="run one exploration episode")
     e.add_argument("--scene", default="castle_60m", help="bundled name or mesh path")
     e.add_argument("--mesh", dest="scene", help="alias of --scene for a mesh path")
-    e.add_argument("--policy", default="magician", choices=["magician", "greedy", "random", "frontier"])
+    e.add_argument("--policy", default="magician", choices=list(POLICIES))
     e.add_argument("--steps", type=int, default=100)
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--start", type=int, default=None, help="start pose index (default: seed modulo 5)")
-    e.add_argument("--preset", default="cpu", choices=["cpu", "paper", "tiny"])
-    e.add_argument("--nb", type=int, default=None, help="beams N_b")
-    e.add_argument("--nd", type=int, default=None, help="look-ahead moves N_d")
-    e.add_argument("--nf", type=int, default=None, help="moves executed between replans N_f")
-    e.add_argument("--occupancy", default=None, choices=["learned", "carving", "oracle"])
+    e.add_argument("--compile-cache", default=None,
+                   help="folder of JAX's persistent compilation cache (default $MAGIJAX_COMPILE_CACHE or "
+                        "~/.cache/magijax/jax)")
     e.add_argument("--export", default=None, choices=["nerfstudio"], help="also write the frames for nerfstudio")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
     e.add_argument("--out", default=None, help="output folder (default runs/SCENE_POLICY_seedS)")
+    add_arguments(e)
 
     c = sub.add_parser("capture", parents=[common], help="capture depth + RGB from the start poses")
     c.add_argument("--scene", default="castle_60m", help="bundled name or mesh path")

@@ -20,20 +20,15 @@ from flax import struct
 OCCUPIED = 0.5  # occupancy strictly above this makes a proxy an opaque Gaussian
 
 
-def _host_array(x) -> np.ndarray | None:
-    """``x`` as a numpy array when it is concrete host or device data of rank >= 1, else None.
-
-    None for tracers, scalars and the placeholder leaves JAX puts in pytrees (in_axes specs, ``None``),
-    so validation below never fires inside a transformation."""
-    if isinstance(x, jax.core.Tracer) or x is None or isinstance(x, (int, float, bool)):
+def _static_shape(x) -> tuple[int, ...] | None:
+    """The shape of an array-like field, read from its metadata (no host transfer, works on tracers), or
+    None for the placeholder leaves JAX puts in pytrees (in_axes specs, ``None``) and for scalars."""
+    if x is None or isinstance(x, (int, float, bool)):
         return None
-    if not isinstance(x, (np.ndarray, jax.Array, list, tuple)):
-        return None
-    try:
-        a = np.asarray(x)
-    except Exception:  # noqa: BLE001 - anything not array-like is not ours to validate
-        return None
-    return a if a.ndim >= 1 and a.dtype != object else None
+    shape = getattr(x, "shape", None)
+    if shape is None and isinstance(x, (list, tuple)):
+        shape = np.shape(x)
+    return tuple(shape) if shape is not None and len(shape) >= 1 else None
 
 
 @struct.dataclass
@@ -56,10 +51,10 @@ class Gaussians:
     novelty: jax.Array
 
     def __post_init__(self):
-        arrays = {k: _host_array(getattr(self, k)) for k in ("means", "radii", "opacity", "novelty")}
-        if any(a is None for a in arrays.values()):
+        # shapes only: flax rebuilds the object on every unflatten, so nothing here may touch the data
+        shapes = {k: _static_shape(getattr(self, k)) for k in ("means", "radii", "opacity", "novelty")}
+        if any(s is None for s in shapes.values()):
             return
-        shapes = {k: a.shape for k, a in arrays.items()}
         means = shapes["means"]
         if len(means) < 2 or means[-1] != 3:
             raise ValueError(f"Gaussians.means must have shape [N, 3], got {means}")

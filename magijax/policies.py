@@ -8,8 +8,9 @@ metrics of `explore`, so they compare fairly; only the choice of the next move d
   observed-free proxies with a never-observed neighbour; head for the nearest one, and turn to face it once
   moving brings it no closer.
 
-`random_action` and `frontier_action` are pure JAX and run inside the episode's jitted step; the beam-search
-policies go through `planner.make_plan_step`.
+Every policy first refreshes the imagined map (`imagine.refresh`), so all see the same map. The beam-search
+policies' planning step (`make_plan_step`: refresh, then `planner` search) and `random_action` /
+`frontier_action` are pure JAX and run inside the episode's compiled programs.
 """
 
 from __future__ import annotations
@@ -18,10 +19,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .actions import legal_moves
+from .actions import NO_ACTION, legal_moves
+from .imagine import Belief, ImagineConfig, refresh
+from .occupancy.mapping import carving_evidence
+from .planner import PlannerConfig, PlanState
+from .planner import make_plan_step as make_search_step
 
 POLICIES = ("magician", "greedy", "random", "frontier")
-NO_ACTION = -1
+PLANNING_POLICIES = ("magician", "greedy")  # the beam-search policies (greedy: N_b = N_d = N_f = 1)
 FRONTIER_NEIGHBOURS = 8      # proxies that count as neighbours of a proxy when looking for frontiers
 FRONTIER_FACING_WEIGHT = 0.5  # metres of approach worth one unit of cosine towards the target, per cell
 
@@ -30,6 +35,22 @@ def check_policy(policy: str) -> str:
     if policy not in POLICIES:
         raise ValueError(f"unknown policy {policy!r}; choose one of {', '.join(POLICIES)}")
     return policy
+
+
+def make_plan_step(config: PlannerConfig, imagine: ImagineConfig):
+    """The planning step of the beam-search policies, one pure function for ``jax.jit``:
+    ``plan_step(state: PlanState, belief: imagine.Belief, key) -> (state, belief, Plan)``: the imagined map
+    is refreshed (`imagine.refresh`: online training step, occupancy query, opacities), then the beam search
+    runs on the new Gaussians (`planner.make_plan_step`). Returned state and belief carry the new Gaussians,
+    parameters, optimizer state and loss."""
+    search = make_search_step(config)
+
+    def plan_step(state: PlanState, belief: Belief, key):
+        g, belief = refresh(imagine, state.gaussians, belief, key)
+        state = state.replace(gaussians=g)
+        return state, belief, search(state)
+
+    return plan_step
 
 
 def random_action(space, pose, g, safety_radius, key, allowed=None, refused=None, flown=None) -> jax.Array:
@@ -61,9 +82,7 @@ def frontier_mask(n_free, n_surface, neighbours) -> jax.Array:
     surface: the proxy layer on a surface is thin, so free proxies there touch unknown proxies hidden
     *behind* it (occluded, not unexplored), and without it the nearest frontier was almost always the
     surface the agent was already looking at."""
-    free = (n_free > 0) & (n_surface == 0)
-    unknown = (n_free == 0) & (n_surface == 0)
-    surface = n_surface > 0
+    free, surface, unknown = carving_evidence(n_free, n_surface)
     return free & jnp.any(unknown[neighbours], axis=-1) & ~jnp.any(surface[neighbours], axis=-1)
 
 

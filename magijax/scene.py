@@ -32,30 +32,38 @@ pose grid with cells of about ``S / 4`` (outdoor) or ``S / 10`` (indoor); 5 seed
 cells clear of geometry. "Indoor" is detected when the mesh seen from outside its bounds shows mostly back
 faces (normals pointing into rooms, see `detect_kind`).
 
-The drone pose grid has elevations {-60, -30, 0, 30, 60} deg and 10 azimuth steps of 36 deg (PAPER.md).
+The drone pose grid has elevations {-60, -30, 0, 30, 60} deg and 10 azimuth steps of 36 deg (PAPER.md); its
+constants and the derived grid shape belong to the action space (`actions.ELEVATIONS_DEG`, `actions.N_AZIMUTH`,
+`actions.grid_shape`).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import trimesh
 
+from .actions import ELEVATIONS_DEG, N_AZIMUTH, grid_shape, scene_action_space
+
 BUNDLED_DIR = Path(__file__).parent / "data" / "scenes"
 MESH_SUFFIXES = (".ply", ".obj", ".glb", ".gltf", ".off", ".stl")
-ELEVATIONS_DEG = (-60.0, -30.0, 0.0, 30.0, 60.0)
-N_AZIMUTH = 10
+# The benchmark splits (DESIGN.md, "Scene splits"). dev: tune, train and diagnose here (the occupancy model also
+# trains on other dev meshes, `occupancy.data.TRAIN_SCENES`). test: the benchmark meshes of ../shared/scenes
+# nothing is tuned or trained on (load them with --scenes-dir); report on them once settings are chosen.
+SPLITS = {
+    "dev": ("castle_60m", "bullring_arena", "gothic_cathedral", "arras_belfry", "vizdoom_my_way_home",
+            "openarena_oa_dm4"),
+    "test": ("armadillo_statue_30m", "cruiser_cg57", "dragon_statue_40m", "fzk_haus", "samurai_monastery"),
+}
 N_START_POSES = 5
 CAMERA_MARGIN_FRACTION = 0.2     # outdoor camera box grows the scene box by this fraction of S
 CLEARANCE_FRACTION = 0.02        # ground clearance / indoor wall margin as a fraction of S ...
 MIN_CLEARANCE_M = 0.5            # ... but at least this many metres
-CELLS_PER_S = {"outdoor": 4.0, "indoor": 10.0}
-MAX_CELLS_PER_AXIS = 16
 
 
 def _y_up_to_z_up(points: np.ndarray) -> np.ndarray:
@@ -84,6 +92,8 @@ class Scene:
       ground_clearance: metres.
       settings_source: "json", "macarons" or "derived" (what each field came from is in ``settings``).
       settings: the resolved settings as a JSON-able dict (magijax layout).
+      intersector: the embree ray caster of the true mesh (`make_intersector`; built from ``mesh`` when not
+        given).
     """
 
     name: str
@@ -100,6 +110,11 @@ class Scene:
 
     elevations_deg: tuple[float, ...] = ELEVATIONS_DEG
     n_azimuth: int = N_AZIMUTH
+    intersector: Any = dataclasses.field(default=None, repr=False, compare=False)
+
+    def __post_init__(self):
+        if self.intersector is None:
+            self.intersector = make_intersector(self.mesh)
 
     @property
     def scale(self) -> float:
@@ -122,22 +137,15 @@ class Scene:
         return (np.asarray(self.elevations_deg)[idx[..., 3]], idx[..., 4] * (360.0 / self.n_azimuth))
 
     def pose_c2w(self, index) -> np.ndarray:
-        """Camera-to-world ``[..., 4, 4]`` float32 of pose indices ``[..., 5]``."""
-        from .camera import c2w_from_angles
-
-        idx = np.asarray(index)
-        elev, azim = self.pose_angles(idx)
-        return np.asarray(c2w_from_angles(self.grid_position(idx[..., :3]), elev, azim))
+        """Camera-to-world ``[..., 4, 4]`` float32 of pose indices ``[..., 5]``: the drone action space's
+        `DroneGrid.c2w` (`actions.scene_action_space`), the very poses the agent flies."""
+        space = scene_action_space(self, "drone")
+        return np.asarray(space.c2w(space.state(np.asarray(index))))
 
     @property
     def start_c2w(self) -> np.ndarray:
         """``[K, 4, 4]`` start poses."""
         return self.pose_c2w(self.start_indices)
-
-    @functools.cached_property
-    def intersector(self):
-        """The embree ray caster of the true mesh (built once)."""
-        return make_intersector(self.mesh)
 
     def summary(self) -> dict:
         ext = self.mesh.bounds[1] - self.mesh.bounds[0]
@@ -281,28 +289,45 @@ def _box(value, what: str, path) -> np.ndarray:
 # -------------------------------------------------------------------------------------- derivation
 
 
-def first_hits(intersector, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Ray cast along unit ``dirs [M, 3]``: (distance to the first hit, inf where none; whether the hit face
-    is a back face, i.e. its normal points along the ray)."""
+def cast_rays(intersector, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The one ray-casting core: embree finds the first triangle along each ray (in float32), the hit is then
+    recomputed in float64 as the exact intersection with that triangle's plane.
+
+    Args:
+      intersector: `make_intersector` of the mesh.
+      origins, dirs: ``[M, 3]`` float64 rays; ``dirs`` need not be unit (embree normalises them itself).
+    Returns:
+      ``t: [M]`` float64 ray parameter of the plane intersection (``origin + t dir``; inf where nothing is
+      hit), ``tri: [M]`` int hit face (-1 where none), ``facing: [M]`` float64 ``n . dir`` of the hit face's
+      normal (0 where none; > 0: a back face). Grazing hits (``|n . dir| < 1e-12``) divide by
+      ``+-1e-12``, keeping the sign.
+    """
     tri = intersector.intersects_first(origins, dirs)
-    dist = np.full(len(origins), np.inf)
-    back = np.zeros(len(origins), bool)
-    hit = tri >= 0
-    if hit.any():
+    t = np.full(len(origins), np.inf)
+    facing = np.zeros(len(origins))
+    hit = np.flatnonzero(tri >= 0)
+    if len(hit):
         mesh = intersector.mesh
         n = mesh.face_normals[tri[hit]]
         p0 = mesh.triangles[tri[hit], 0]
-        denom = np.einsum("ij,ij->i", n, dirs[hit])
-        t = np.einsum("ij,ij->i", n, p0 - origins[hit]) / np.where(np.abs(denom) < 1e-12, 1e-12, denom)
-        dist[hit] = np.abs(t)
-        back[hit] = denom > 0
-    return dist, back
+        denom = (n * dirs[hit]).sum(axis=1)
+        num = (n * (p0 - origins[hit])).sum(axis=1)
+        t[hit] = num / np.where(np.abs(denom) < 1e-12, np.copysign(1e-12, denom), denom)
+        facing[hit] = denom
+    return t, tri, facing
+
+
+def first_hits(intersector, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ray cast along unit ``dirs [M, 3]``: (distance to the first hit, inf where none; whether the hit face
+    is a back face, i.e. its normal points along the ray). See `cast_rays`."""
+    t, _, facing = cast_rays(intersector, origins, dirs)
+    return np.abs(t), facing > 0
 
 
 _AXES = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], np.float64)
 
 
-def _axis_hits(intersector, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def axis_hits(intersector, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``[M, 6]`` hit and back-face flags of the six axis rays from each point."""
     dist, back = first_hits(intersector, np.repeat(points, 6, axis=0), np.tile(_AXES, (len(points), 1)))
     return np.isfinite(dist).reshape(-1, 6), back.reshape(-1, 6)
@@ -346,7 +371,7 @@ def clear_of_geometry(scene_like, points: np.ndarray, clearance: float) -> np.nd
     mesh, intersector, kind = scene_like
     tree = _surface_kdtree(mesh, clearance / 4.0)
     far = tree.query(points, k=1)[0] >= clearance
-    hit, back = _axis_hits(intersector, points)
+    hit, back = axis_hits(intersector, points)
     if kind == "indoor":  # inside a room: walls, floor and ceiling all around, seen from their front
         return far & hit.all(axis=1) & ~back.any(axis=1)
     inside = hit.all(axis=1)
@@ -382,9 +407,7 @@ def derive_settings(mesh: trimesh.Trimesh, intersector, given: dict, seed: int =
         out["camera_box"] = np.stack([cam_lo, np.maximum(cam_hi, cam_lo + 1e-3)])
     cam_box = out["camera_box"]
     if out.get("pose_grid") is None:
-        cell = S / CELLS_PER_S[kind]
-        ext = cam_box[1] - cam_box[0]
-        out["pose_grid"] = [int(np.clip(round(e / cell), 1, MAX_CELLS_PER_AXIS)) for e in ext]
+        out["pose_grid"] = list(grid_shape(cam_box[1] - cam_box[0], S, kind))
     grid = np.asarray(out["pose_grid"], np.int64)
     if grid.shape != (3,) or np.any(grid < 1):
         raise ValueError(f"pose_grid must be 3 positive integers, got {out['pose_grid']}")
@@ -470,6 +493,6 @@ def load_scene(name_or_path: str | os.PathLike, scenes_dir: str | os.PathLike | 
     scene = Scene(name=path.stem, path=path, mesh=mesh,
                   kind=s["kind"], scene_box=s["scene_box"], camera_box=s["camera_box"],
                   grid_shape=tuple(int(v) for v in s["pose_grid"]), start_indices=s["start_poses"],
-                  ground_clearance=s["ground_clearance"], settings_source=source, settings=settings)
-    scene.__dict__["intersector"] = intersector  # reuse the caster built for derivation
+                  ground_clearance=s["ground_clearance"], settings_source=source, settings=settings,
+                  intersector=intersector)  # reuse the caster built for derivation
     return scene

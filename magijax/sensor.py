@@ -17,7 +17,7 @@ import jax
 import numpy as np
 
 from .camera import Camera, depth_to_points
-from .scene import Scene
+from .scene import Scene, cast_rays, first_hits
 
 DEFAULT_MAX_RANGE_FRACTION = 3.0  # max range = this x S unless given
 AMBIENT = 0.25
@@ -73,17 +73,8 @@ def cast(scene: Scene, cam: Camera, c2w) -> tuple[np.ndarray, np.ndarray]:
     rot, origin = c2w[:, :3, :3], c2w[:, :3, 3]
     dirs = np.matmul(dirs_cam[None], np.swapaxes(rot, 1, 2)).reshape(-1, 3)  # matmul: einsum is 5x slower
     origins = np.repeat(origin, len(dirs_cam), axis=0)
-    tri = scene.intersector.intersects_first(origins, dirs)  # it normalises the directions itself
-    depth = np.full(len(dirs), np.inf)
-    hit = np.flatnonzero(tri >= 0)
-    if len(hit):
-        n = scene.mesh.face_normals[tri[hit]]
-        p0 = scene.mesh.triangles[tri[hit], 0]
-        denom = (n * dirs[hit]).sum(axis=1)
-        num = (n * (p0 - origins[hit])).sum(axis=1)
-        # dirs have unit camera-z, so the ray parameter is the z-depth; guard grazing hits (denom ~ 0)
-        t = num / np.where(np.abs(denom) < 1e-12, np.copysign(1e-12, denom), denom)
-        depth[hit] = np.where(t > 0, t, np.inf)
+    t, tri, _ = cast_rays(scene.intersector, origins, dirs)
+    depth = np.where(t > 0, t, np.inf)  # dirs have unit camera-z, so the ray parameter is the z-depth
     shape = (len(c2w), cam.height, cam.width)
     return depth.reshape(shape), tri.reshape(shape)
 
@@ -141,8 +132,6 @@ def segment_hits_mesh(scene: Scene, start, end, margin: float = 0.0) -> np.ndarr
     within ``margin`` of a surface straight ahead. Zero-length moves (pure rotations) are never blocked.
     Returns ``[M]`` bool (or a bool for ``[3]`` inputs).
     """
-    from .scene import first_hits
-
     p0 = np.atleast_2d(np.asarray(start, np.float64))
     p1 = np.atleast_2d(np.asarray(end, np.float64))
     if p0.shape != p1.shape or p0.shape[1] != 3:

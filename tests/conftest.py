@@ -1,10 +1,16 @@
 """Shared fixtures: small procedural meshes with analytic geometry."""
 
+import os
+import tempfile
+
 import numpy as np
 import pytest
 import trimesh
 
 from magijax.scene import load_scene
+
+# the CLI turns on JAX's persistent compilation cache; keep the tests' entries out of the user's cache folder
+os.environ.setdefault("MAGIJAX_COMPILE_CACHE", tempfile.mkdtemp(prefix="magijax-test-cache-"))
 
 
 def square_mesh(half: float = 50.0, z: float = 0.0) -> trimesh.Trimesh:

@@ -9,7 +9,7 @@ import trimesh
 from conftest import write_mesh
 from magijax.actions import drone_grid
 from magijax.cli import main
-from magijax.explore import explore
+from magijax.explore import compiled_programs, explore
 from magijax.gaussians import Gaussians
 from magijax.metrics import CoverageTracker, surface_samples
 from magijax.policies import frontier_action, random_action
@@ -53,6 +53,11 @@ def test_episode_is_deterministic_for_a_seed():
     np.testing.assert_array_equal(a.coverage, b.coverage)
     np.testing.assert_array_equal(a.gains, b.gains)
     assert a.start == 3 and np.all(a.gains[a.actions >= 0] > 0)
+    # compile once: another seed and start with the same config and shapes trace nothing new
+    traces = {k: f._cache_size() for k, f in compiled_programs().items()}
+    c = explore(scene, "magician", steps=2, seed=4, start=1, preset="tiny", occupancy="oracle", n_beams=2, horizon=2)
+    assert {k: f._cache_size() for k, f in compiled_programs().items()} == traces
+    assert c.compile_s < a.compile_s and c.start == 1
 
 
 def test_cli_episode_outputs_and_coverage_from_reconstruction(tmp_path):

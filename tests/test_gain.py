@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from magijax.camera import Camera, look_at, project, world_to_camera
-from magijax.gain import coverage_gain, mark_observed, visibility
+from magijax.gain import coverage_gain, gain_contribution, gain_weights, mark_observed, visibility
 from magijax.gaussians import Gaussians
 from magijax.splat import NEAR, Render, render
 
@@ -85,6 +85,49 @@ def test_mark_observed_rule():
                 expect[i] = 0.0
     np.testing.assert_allclose(out, expect.astype(np.float32))
     assert (expect == 0).sum() > 20 and (expect > 0).sum() > 20  # both outcomes are exercised
+
+
+def _brute_weights(means, radii, opacity, cam, c2w):
+    """float64 ``[N, H, W]`` T_i(p) alpha_i(p) and alpha_i(p), with DESIGN's alpha (0.99 clamp, 1/255 cut)
+    and front-to-back compositing by z (all Gaussians in front of the camera)."""
+    pc = np.asarray(world_to_camera(c2w, jnp.asarray(means)), np.float64)
+    z = pc[:, 2]
+    u = cam.fx * pc[:, 0] / z + cam.cx
+    v = cam.fy * pc[:, 1] / z + cam.cy
+    s = np.maximum(cam.fx * radii / z, 0.3)
+    jj, ii = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
+    d2 = (jj[None] - u[:, None, None]) ** 2 + (ii[None] - v[:, None, None]) ** 2
+    a = np.minimum(0.99, opacity[:, None, None] * np.exp(-d2 / (2 * s[:, None, None] ** 2)))
+    a = np.where(a >= 1 / 255, a, 0.0)
+    t = np.ones((cam.height, cam.width))
+    ta = np.zeros_like(a)
+    for i in np.argsort(z):
+        ta[i] = t * a[i]
+        t = t * (1 - a[i])
+    return ta, a
+
+
+def test_gain_contribution_against_brute_force_and_the_gain_itself():
+    """``d gain / d novelty`` of a view: the float64 sum_p W(p) T_i(p) alpha_i(p) with the gain's pixel
+    weights (exact mode, from the rendered depth), and for any novelty <n, contrib> is the rendered gain."""
+    rng = np.random.default_rng(5)
+    n = 150
+    means = np.stack([rng.uniform(-2, 2, n), rng.uniform(3, 9, n), rng.uniform(-1.5, 1.5, n)], -1)
+    radii, opacity = rng.uniform(0.2, 0.6, n), rng.uniform(0.1, 1.0, n)
+    g = Gaussians(means=jnp.asarray(means, jnp.float32), radii=jnp.asarray(radii, jnp.float32),
+                  opacity=jnp.asarray(opacity, jnp.float32), novelty=jnp.ones(n, jnp.float32))
+    c2w = look_at(jnp.zeros(3), jnp.array([0.0, 1.0, 0.0]))
+    d_th = 4.0
+    contrib, r = jax.jit(lambda g, c: gain_contribution(g, CAM, c, d_th, mode="exact"))(g, c2w)
+    ta, _ = _brute_weights(means, radii, opacity, CAM, c2w)
+    w = np.asarray(gain_weights(r.depth, d_th), np.float64)
+    want = np.sum(ta * w[None], axis=(1, 2))
+    assert (want > 1.0).sum() > 20 and (want < 1e-3).sum() > 5  # some contribute, some are hidden
+    np.testing.assert_allclose(contrib, want, rtol=1e-3, atol=2e-3)
+    for seed in range(3):
+        nov = jnp.asarray(np.random.default_rng(seed).uniform(0, 1, n), jnp.float32)
+        gain = coverage_gain(render(g.replace(novelty=nov), CAM, c2w, mode="exact"), d_th)
+        np.testing.assert_allclose(float(jnp.dot(nov, contrib)), float(gain), rtol=1e-5)
 
 
 def _brute_visibility(means, radii, opacity, cam, c2w):

@@ -90,3 +90,25 @@ def test_pytree_through_jit_and_vmap():
     batched = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), g)
     axes = Gaussians(means=0, radii=0, opacity=0, novelty=0)  # an in_axes spec is a Gaussians of ints
     assert jax.vmap(lambda g: g.opacity.sum(), in_axes=(axes,))(batched).shape == (2,)
+
+
+def test_a_jitted_call_returning_gaussians_makes_no_host_transfer():
+    """Building Gaussians (flax does it on every unflatten) reads only shapes: with transfers disallowed,
+    a compiled call that takes and returns Gaussians runs, and the shape check still fires on bad input."""
+    n = 64
+    g = Gaussians(means=jnp.zeros((n, 3)), radii=jnp.full((n,), 0.1), opacity=jnp.full((n,), 0.8),
+                  novelty=jnp.ones((n,)))
+    halve = jax.jit(lambda g: g.replace(opacity=g.opacity * 0.5, novelty=jnp.zeros_like(g.novelty)))
+    halve(g)  # compile outside the guard
+    with jax.transfer_guard("disallow"):
+        out = halve(g)
+        out = halve(out)
+    assert isinstance(out, Gaussians) and out.n == n
+    np.testing.assert_allclose(out.opacity, 0.2)
+    # the check reads metadata only (on a CPU the guard lets host reads through, so prove it another way):
+    # it still works on arrays whose buffers are gone
+    short, gone = g.radii[:3], jnp.ones((n,))
+    gone.delete()
+    with jax.transfer_guard("disallow"), pytest.raises(ValueError, match="shape"):
+        Gaussians(means=g.means, radii=short, opacity=gone, novelty=g.novelty)
+    assert Gaussians(means=g.means, radii=g.radii, opacity=gone, novelty=g.novelty).n == n

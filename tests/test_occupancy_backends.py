@@ -24,10 +24,9 @@ BOX = np.array([[-20.0, -20.0, -5.0], [20.0, 20.0, 15.0]])
 def scene_of(mesh, name="procedural", kind="outdoor", box=None):
     lo, hi = mesh.bounds
     box = np.stack([lo, hi]) if box is None else box
-    scene = Scene(name=name, path=None, mesh=mesh, kind=kind, scene_box=box, camera_box=box, grid_shape=(1, 1, 1),
-                  start_indices=np.zeros((1, 5), np.int64), ground_clearance=0.5, settings_source="test", settings={})
-    scene.__dict__["intersector"] = make_intersector(mesh)
-    return scene
+    return Scene(name=name, path=None, mesh=mesh, kind=kind, scene_box=box, camera_box=box, grid_shape=(1, 1, 1),
+                 start_indices=np.zeros((1, 5), np.int64), ground_clearance=0.5, settings_source="test", settings={},
+                 intersector=make_intersector(mesh))
 
 
 @pytest.fixture(scope="module")

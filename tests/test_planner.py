@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 from flax import struct
 
-from magijax.actions import ActionSpace, DronePose, drone_grid, legal_moves, wheeled
+from magijax import planner as P
+from magijax.actions import NO_ACTION, ActionSpace, DronePose, drone_grid, legal_moves, wheeled
 from magijax.camera import Camera
-from magijax.gain import coverage_gain, mark_observed, visibility
+from magijax.gain import coverage_gain, mark_observed
 from magijax.gaussians import Gaussians
-from magijax.planner import (NO_ACTION, PlannerConfig, PlanState, _search_jit, _top_candidates, beam_search,
-                             make_plan_step)
+from magijax.planner import PlannerConfig, PlanState, _search_jit, beam_search, make_plan_step
 from magijax.splat import render
 
 CAM = Camera.from_fov(12, 16, 60.0)
@@ -49,8 +49,8 @@ def search(g=G, start=START, space=SPACE, n_beams=1, horizon=1, safety=SAFETY, *
                        horizon, d_th=D_TH, tolerance=TOL, safety_radius=safety, render_options=RENDER, **kw)
 
 
-@functools.partial(jax.jit, static_argnames="fade")
-def _rollout(g, start_index, seqs, safety, fade=False):
+@jax.jit
+def _rollout(g, start_index, seqs, safety):
     """Brute force over every action sequence ``seqs [S, H]`` from the start: stepping, testing validity,
     rendering and marking observed one move at a time. Returns value ``[S]`` (-inf when any move is
     invalid), gains ``[S, H]``, move validity ``[S, H]`` and poses ``[S, H, 5]``."""
@@ -65,8 +65,6 @@ def _rollout(g, start_index, seqs, safety, fade=False):
             gain = coverage_gain(r, D_TH)
             value = jnp.where(valid[a], value + gain, -jnp.inf)
             nov = mark_observed(gn, CAM, c2w, r.depth, TOL)
-            if fade:
-                nov = nov * (1.0 - visibility(g, CAM, c2w))
             return (s1, nov, value), (gain, valid[a], s1.index)
         init = (DronePose(index=start_index), g.novelty, jnp.float32(0.0))
         (_, _, value), (gains, valid, poses) = jax.lax.scan(step, init, seq)
@@ -75,17 +73,73 @@ def _rollout(g, start_index, seqs, safety, fade=False):
 
 
 @functools.lru_cache(maxsize=None)
-def brute_force(horizon=3, fade=False):
+def brute_force(horizon=3):
     """All ``10^horizon`` sequences from START in G (computed once for the module)."""
     seqs = np.array(list(itertools.product(range(SPACE.n_actions), repeat=horizon)), np.int32)
-    out = _rollout(G, jnp.asarray(START, jnp.int32), jnp.asarray(seqs), jnp.float32(SAFETY), fade=fade)
+    out = _rollout(G, jnp.asarray(START, jnp.int32), jnp.asarray(seqs), jnp.float32(SAFETY))
     return (seqs,) + tuple(np.asarray(x) for x in out)
 
 
 def test_top_candidates_break_ties_towards_the_lower_index():
     v = jnp.array([1.0, 3.0, 3.0, -jnp.inf, jnp.nan, 3.0, 0.0, -0.0, -jnp.inf])
-    np.testing.assert_array_equal(_top_candidates(v, 9), [1, 2, 5, 0, 6, 7, 3, 4, 8])
-    np.testing.assert_array_equal(_top_candidates(jnp.full(6, -jnp.inf), 3), [0, 1, 2])
+    np.testing.assert_array_equal(P.top_candidates(v, 9), [1, 2, 5, 0, 6, 7, 3, 4, 8])
+    np.testing.assert_array_equal(P.top_candidates(jnp.full(6, -jnp.inf), 3), [0, 1, 2])
+
+
+def small_problem(n_beams=2, max_beams=3):
+    return P.problem(G, CAM, SPACE, n_beams, 2, D_TH, TOL, SAFETY, max_beams=max_beams, max_horizon=2,
+                     render_options=P._options(RENDER))
+
+
+def test_cache_lookup_finds_hits_and_numbers_new_poses_by_first_appearance():
+    """Slots 0-1 hold poses a, b (slot 2 holds a stale copy of c beyond ``size``): candidates
+    [c, a, c, d, b, d(invalid), e] hit a and b, and c, d, e get slots 2, 3, 4 in order of first
+    appearance, each rendered once (the first valid candidate with that pose)."""
+    a, b, c, d, e = ([i, 0, 0] for i in range(5))
+    cache = P.ViewCache(keys=jnp.array([a, b, c, [0, 0, 0]], jnp.int32), contrib=jnp.zeros((4, 1)),
+                        depth=jnp.zeros((4, 1, 1)), size=jnp.int32(2))
+    keys = jnp.array([c, a, c, d, b, d, e], jnp.int32)
+    valid = jnp.array([True, True, True, True, True, False, True])
+    entry, first, n_new = P.cache_lookup(cache, keys, valid)
+    np.testing.assert_array_equal(entry, [2, 0, 2, 3, 1, 3, 4])
+    np.testing.assert_array_equal(first, [True, False, False, True, False, False, True])
+    assert int(n_new) == 3
+    # an invalid candidate whose pose is new on its own is never rendered
+    entry, first, n_new = P.cache_lookup(cache, jnp.array([e, a], jnp.int32), jnp.array([False, True]))
+    assert not bool(first[0]) and int(n_new) == 0 and int(entry[1]) == 0
+
+
+def test_select_keeps_the_best_with_ties_dead_slots_and_parent_novelty():
+    """Three slots, run-time N_b = 2: the two best candidates by parent value + gain are kept (a tie goes to
+    the lower flat index), the third slot is dead (-inf, gain 0), and each kept beam carries its parent's
+    novelty (no depth: nothing is marked)."""
+    p = small_problem(n_beams=2)
+    n_act, n = SPACE.n_actions, G.novelty.shape[0]
+    beams = P.init_beams(p, SPACE.state(START), G.novelty)
+    beams = beams.replace(value=jnp.array([1.0, 0.5, -jnp.inf]),
+                          novelty=jnp.stack([jnp.full(n, 0.1), jnp.full(n, 0.2), jnp.full(n, 0.3)]))
+    nxt, valid = P.expand(p, beams, 1)
+    assert not bool(valid[2 * n_act:].any())  # the dead beam expands to nothing
+    gains = jnp.zeros(3 * n_act).at[n_act + 4].set(1.0).at[3].set(0.5).at[7].set(0.5)  # 1.5 (b1), 1.5, 1.5
+    valid = valid.at[jnp.array([3, 7, n_act + 4])].set(True)
+    new, (parent, action, gain, _, _) = P.select(p, beams, nxt, valid, gains, jnp.zeros((3 * n_act, 12, 16)))
+    np.testing.assert_array_equal(parent[:2], [0, 0])  # indices 3 and 7 beat n_act + 4 on the tie
+    np.testing.assert_array_equal(action[:2], [3, 7])
+    np.testing.assert_allclose(new.value, [1.5, 1.5, -np.inf])
+    np.testing.assert_allclose(gain, [0.5, 0.5, 0.0])
+    np.testing.assert_allclose(new.novelty[:2], 0.1)
+
+
+def test_backtrack_follows_the_pointers_to_the_start():
+    """Two steps, two slots: final slot 0 came from slot 1 at step 0, final slot 1 from slot 0."""
+    parent = jnp.array([[0, 0], [1, 0]])
+    action = jnp.array([[3, 5], [7, 9]])
+    gain = jnp.array([[1.0, 2.0], [3.0, 4.0]])
+    pose = jnp.array([[10, 11], [20, 21]])
+    actions, gains, poses, _ = P.backtrack((parent, action, gain, pose, jnp.zeros((2, 2, 4, 4))), jnp.arange(2))
+    np.testing.assert_array_equal(actions, [[5, 7], [3, 9]])
+    np.testing.assert_array_equal(gains, [[2.0, 3.0], [1.0, 4.0]])
+    np.testing.assert_array_equal(poses, [[11, 20], [10, 21]])
 
 
 def check_consistent(plan, space=SPACE):
@@ -184,7 +238,7 @@ def test_masked_settings_match_separate_compiles():
     batched = state.replace(n_beams=jnp.array([nb for nb, _ in grid], jnp.int32),
                             horizon=jnp.array([nh for _, nh in grid], jnp.int32))
     axes = PlanState(gaussians=None, pose=None, n_beams=0, horizon=0)
-    _, plans = jax.jit(jax.vmap(make_plan_step(config), in_axes=(axes, None)))(batched, jax.random.key(0))
+    plans = jax.jit(jax.vmap(make_plan_step(config), in_axes=(axes,)))(batched)
     for i, (nb, nh) in enumerate(grid):
         ref = search(n_beams=nb, horizon=nh)
         np.testing.assert_array_equal(plans.actions[i, :nh], ref.actions)
@@ -197,17 +251,16 @@ def test_plan_step_is_deterministic_and_compiles_once():
     config = PlannerConfig(cam=CAM, space=SPACE, d_th=D_TH, tolerance=TOL, safety_radius=SAFETY,
                            max_beams=5, max_horizon=4, render_options=tuple(RENDER.items()))
     step = jax.jit(make_plan_step(config))
-    key = jax.random.key(0)
     s1 = PlanState.create(config, G, SPACE.state(START), n_beams=3, horizon=2)
-    a = step(s1, key)[1]
-    b = step(s1, key)[1]
+    a = step(s1)
+    b = step(s1)
     jax.tree_util.tree_map(np.testing.assert_array_equal, a, b)
     # another pose, novelty, N_b and N_d: the same executable
     nov = np.ones(G.novelty.shape[0], np.float32)
     nov[::2] = 0.0
     s2 = PlanState.create(config, G.replace(novelty=jnp.asarray(nov)), SPACE.state((2, 3, 1, 1, 7)),
                           n_beams=5, horizon=4)
-    c = step(s2, jax.random.key(1))[1]
+    c = step(s2)
     assert step._cache_size() == 1
     check_consistent(a)
     check_consistent(c)
@@ -351,26 +404,10 @@ def test_refused_moves_are_invalid_at_every_step_in_both_directions():
     i_want = int(np.argmax(want))
     config = PlannerConfig(cam=CAM, space=SPACE, d_th=D_TH, tolerance=TOL, safety_radius=SAFETY,
                            max_beams=10, max_horizon=2, render_options=tuple(RENDER.items()))
-    plan = jax.jit(make_plan_step(config))(PlanState.create(config, G, SPACE.state(START), refused=refused),
-                                           jax.random.key(0))[1]
+    plan = jax.jit(make_plan_step(config))(PlanState.create(config, G, SPACE.state(START), refused=refused))
     assert i_want != best
     np.testing.assert_array_equal(np.asarray(plan.actions), seqs[i_want])
     np.testing.assert_allclose(float(plan.value), want[i_want], rtol=1e-4)
-
-
-def test_discount_equals_exhaustive_search_over_the_discounted_sum():
-    """discount = 0.5: n_beams = A^(horizon - 1) equals the argmax of sum_t 0.5^t gain_t over all 10^3
-    sequences, and the plan reports undiscounted gains."""
-    seqs, value, gains, valid, poses = brute_force(3)
-    disc = np.where(valid.all(1), (gains * 0.5 ** np.arange(3)).sum(1), -np.inf)
-    best = int(np.argmax(disc))
-    assert int(np.argmax(value)) != best  # the discount changes the winner here
-    plan = search(n_beams=100, horizon=3, discount=0.5)
-    np.testing.assert_allclose(plan.value, disc[best], rtol=1e-5)
-    np.testing.assert_array_equal(plan.actions, seqs[best])
-    np.testing.assert_allclose(plan.gains, gains[best], rtol=1e-5, atol=1e-5)
-    with pytest.raises(ValueError, match="discount"):
-        search(discount=0.0)
 
 
 def test_known_move_matches_either_direction_only():
@@ -383,17 +420,3 @@ def test_known_move_matches_either_direction_only():
     got = np.asarray(known_move(jnp.asarray(p0), jnp.asarray(p1), jnp.asarray(mem)))
     np.testing.assert_array_equal(got, [True, True, False, True])  # 1e-3 m is within 1e-3 of the 2 m move
     assert not np.asarray(known_move(jnp.asarray(p0), jnp.asarray(p1), jnp.asarray(empty_moves(2)))).any()
-
-
-def test_fade_option_equals_exhaustive_search_with_the_same_update():
-    """PlannerConfig(fade=True): beams also fade novelty by visibility; n_beams = A, horizon 2 still equals
-    exhaustive search over all 10^2 sequences with that update (render_options as in the brute force)."""
-    seqs, values, gains, valid, poses = brute_force(2, fade=True)
-    config = PlannerConfig(cam=CAM, space=SPACE, d_th=D_TH, tolerance=TOL, safety_radius=SAFETY,
-                           max_beams=10, max_horizon=2, render_options=tuple(RENDER.items()), fade=True)
-    plan = jax.jit(make_plan_step(config))(PlanState.create(config, G, SPACE.state(START)), jax.random.key(0))[1]
-    best = int(np.argmax(values))
-    np.testing.assert_allclose(float(plan.value), values[best], rtol=1e-4)
-    np.testing.assert_allclose(np.asarray(plan.gains), gains[best], rtol=1e-4, atol=1e-3)
-    # fading only removes novelty, so the best value never exceeds the plain search's
-    assert values[best] <= brute_force(2)[1].max() + 1e-3

@@ -14,7 +14,7 @@ proxies (``[N, 3]``, the points whose carving counts the map keeps, N = ``map_st
 - ``carving``: ``params`` is ``None``; `query` reads the map's carving counts (observed surface 1, carved free
   0, never observed 0.5; `mapping.carving_probability`); the proxies' coordinates are not read.
 - ``oracle``: ``params = {"prob": [N]}``, the true occupancy of a fixed proxy set computed on the host from the
-  true mesh (`data.mesh_occupancy`, the labels the model was trained on); `query` returns it. For upper-bound
+  true mesh (`truth.mesh_occupancy`, the labels the model was trained on); `query` returns it. For upper-bound
   ablations only: it reads the true mesh, which the agent must not.
 """
 
@@ -111,7 +111,7 @@ class OccupancyBackend:
 
 def oracle_params(scene, proxies, seed: int = 0) -> dict:
     """``{"prob": [N]}`` float32 true occupancy of ``proxies: [N, 3]`` from ``scene``'s true mesh (host)."""
-    from .data import mesh_occupancy
+    from ..truth import mesh_occupancy
 
     return {"prob": jnp.asarray(mesh_occupancy(scene, seed)(np.asarray(proxies, np.float64)), jnp.float32)}
 

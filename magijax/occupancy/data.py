@@ -18,7 +18,8 @@ An example is one simulated map state and labelled queries:
      all six axis-aligned depth maps, i.e. the rays from x along +-X, +-Y, +-Z all hit the mesh; for indoor
      scenes (rooms whose normals face inwards) x is inside the solid unless all six rays hit front faces
      (then it is in a room). The distance to the surface is the distance to 0.2-shell-spaced area-weighted
-     surface samples (error below a fifth of the shell).
+     surface samples (error below a fifth of the shell). This is `truth.mesh_occupancy`, the scene's ground
+     truth (also the ``oracle`` occupancy backend's).
    The shell makes thin open surfaces (roof sheets, single walls: most of our meshes) occupied, which is what
    the planner needs from a Gaussian's opacity (it must occlude), and matches the carving labels, which call
    a proxy within ``tolerance`` of observed depth occupied. Use ``tolerance = shell`` for carving.
@@ -47,12 +48,12 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from ..camera import Camera, look_at
-from ..scene import Scene, _axis_hits, clear_of_geometry, load_scene, make_intersector
+from ..scene import Scene, clear_of_geometry, load_scene, make_intersector
 from ..sensor import capture_depth
+from ..truth import SHELL_FRACTION, mesh_occupancy
 from . import features as F
 from .mapping import carving_probability, init_map, update_map
 
-SHELL_FRACTION = 0.015     # occupied shell around the true surface, x S; also the carving tolerance
 NEAR_SIGMA_FRACTION = 0.02 # std of the near-surface query noise, x S
 RANGE_FRACTION = 3.0       # sensor range, x S (sensor.DEFAULT_MAX_RANGE_FRACTION)
 DATA_CAMERA = Camera.from_fov(48, 84, 60.0)
@@ -239,31 +240,6 @@ def _camera_pool(scene: Scene, clear: Callable[[np.ndarray], np.ndarray], rng, n
     return pts[ok]
 
 
-def mesh_occupancy(scene: Scene, seed=0) -> Callable[[np.ndarray], np.ndarray]:
-    """Ground-truth occupancy ``[M, 3] -> [M]`` bool of an open mesh: six-axis inside rule (outdoor; indoor:
-    not in a room) or within ``SHELL_FRACTION x S`` of the surface (module docstring). ``seed``: an int or a
-    numpy Generator (for the surface samples behind the distance test)."""
-    rng = np.random.default_rng(seed)
-    shell = SHELL_FRACTION * scene.scale
-    spacing = 0.2 * shell
-    n_dense = int(np.clip(scene.mesh.area / spacing ** 2, 20_000, 1_500_000))
-    dense, _ = trimesh.sample.sample_surface(scene.mesh, n_dense, seed=rng)
-    tree = cKDTree(np.concatenate([dense, scene.mesh.vertices]))
-    intersector = scene.intersector
-
-    def occupied(p):
-        p = np.asarray(p, np.float64).reshape(-1, 3)
-        hit, back = _axis_hits(intersector, p)
-        if scene.kind == "indoor":
-            inside = ~(hit.all(1) & ~back.any(1))
-        else:
-            inside = hit.all(1)
-        near = tree.query(p, k=1, distance_upper_bound=shell)[0] <= shell
-        return inside | near
-
-    return occupied
-
-
 def mesh_task(scene: Scene, seed: int = 0) -> Task:
     """A task from a (bundled) open mesh, labelled by `mesh_occupancy`."""
     rng = np.random.default_rng(seed)
@@ -301,8 +277,8 @@ def procedural_task(kind: str, seed: int) -> Task:
         scene_kind = "outdoor"
     scene = Scene(name=f"procedural_{kind}_{seed}", path=None, mesh=mesh, kind=scene_kind, scene_box=scene_box,
                   camera_box=camera_box, grid_shape=(1, 1, 1), start_indices=np.zeros((1, 5), np.int64),
-                  ground_clearance=clearance, settings_source="procedural", settings={})
-    scene.__dict__["intersector"] = make_intersector(mesh)
+                  ground_clearance=clearance, settings_source="procedural", settings={},
+                  intersector=make_intersector(mesh))
     shell = SHELL_FRACTION * scene.scale
     margin = clearance if kind == "room" else 2.0 * max(clearance, shell)
     pool = _camera_pool(scene, lambda p: sdf(p) > margin, rng)

@@ -33,15 +33,13 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from ..camera import Camera, depth_to_points, project, world_to_camera
+from ..camera import Camera, depth_to_points, nearest_pixel
 from . import features as F
-
-NEAR = 1e-6
 
 
 @struct.dataclass
 class MapState:
-    """What the agent knows (all arrays; ``points_per_view`` and ``seed`` are static).
+    """What the agent knows (all arrays; ``points_per_view`` is static).
 
     Attributes:
       points: ``[C, 3]`` surface buffer, world metres; slots ``>= min(point_count, C)`` are unused.
@@ -52,9 +50,10 @@ class MapState:
         held the proxy, occluded or not; 0 = never seen. Never-seen proxies have no occupancy (the authors'
         code keeps them at exactly 0.5, so they never become Gaussians).
       queried_at: ``[N]`` int32, the view count when the proxy's occupancy was last computed (0 = never);
-        `planner.refresh_occupancy` with an occupancy budget refreshes the proxies seen since first.
+        `imagine.refresh` with an occupancy budget refreshes the proxies seen since first.
       centre: ``[3]`` and radius ``[]``: the scene-box frame of the occupancy model (`features.frame_from_box`).
-      points_per_view: static pixels drawn per view.  seed: static seed of the default keys.
+      seed: int32, seed of the default keys (an array, so maps of every seed share one compiled program).
+      points_per_view: static pixels drawn per view.
     """
 
     points: jax.Array
@@ -67,8 +66,8 @@ class MapState:
     radius: jax.Array
     seen_at: jax.Array
     queried_at: jax.Array
+    seed: jax.Array
     points_per_view: int = struct.field(pytree_node=False, default=512)
-    seed: int = struct.field(pytree_node=False, default=0)
 
     @property
     def capacity(self) -> int:
@@ -110,7 +109,7 @@ def init_map(capacity: int, history: int, n_proxies: int, scene_box, points_per_
                     n_free=jnp.zeros((int(n_proxies),), jnp.int32), n_surface=jnp.zeros((int(n_proxies),), jnp.int32),
                     centre=centre, radius=radius, seen_at=jnp.zeros((int(n_proxies),), jnp.int32),
                     queried_at=jnp.zeros((int(n_proxies),), jnp.int32), points_per_view=int(points_per_view),
-                    seed=int(seed))
+                    seed=jnp.int32(int(seed)))
 
 
 def carve(cam: Camera, c2w, depth, proxies, tolerance, max_range=None, return_seen: bool = False):
@@ -122,11 +121,8 @@ def carve(cam: Camera, c2w, depth, proxies, tolerance, max_range=None, return_se
       max_range: metres or None (then pixels without depth carve nothing).
     """
     depth = jnp.asarray(depth, jnp.float32)
-    uv, z = project(cam, world_to_camera(c2w, proxies))
-    j = jnp.floor(uv[..., 0]).astype(jnp.int32)
-    i = jnp.floor(uv[..., 1]).astype(jnp.int32)
-    inside = (z > NEAR) & (i >= 0) & (i < cam.height) & (j >= 0) & (j < cam.width)
-    d = depth[jnp.clip(i, 0, cam.height - 1), jnp.clip(j, 0, cam.width - 1)]
+    i, j, z, inside = nearest_pixel(cam, c2w, proxies)
+    d = depth[i, j]
     hit = d > 0
     free = inside & hit & (z < d - tolerance)
     if max_range is not None:
@@ -182,24 +178,32 @@ def update_map(state: MapState, cam: Camera, c2w, depth, proxies, tolerance, max
 CARVING_RULES = ("surface_wins", "free_wins")
 
 
-def carving_probability(n_free, n_surface, rule: str = "surface_wins") -> jax.Array:
-    """``[N]`` occupancy from carving counts: observed surface 1, carved free 0, never observed 0.5.
-
-    ``rule`` settles proxies with both kinds of evidence: ``surface_wins`` (any surface observation makes
-    it 1; free evidence near a surface usually comes from grazing views) or ``free_wins``.
-    """
+def carving_evidence(n_free, n_surface, rule: str = "surface_wins") -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The carving classes of proxies from their counts: (free, surface, unknown), ``[N]`` bool each and
+    mutually exclusive. Unknown: never carved free and never seen as surface. ``rule`` settles proxies with
+    both kinds of evidence: ``surface_wins`` (any surface observation makes it surface; free evidence near
+    a surface usually comes from grazing views) or ``free_wins``."""
     if rule not in CARVING_RULES:
         raise ValueError(f"unknown carving rule {rule!r}; choose one of {CARVING_RULES}")
     surf, free = jnp.asarray(n_surface) > 0, jnp.asarray(n_free) > 0
     if rule == "surface_wins":
-        return jnp.where(surf, 1.0, jnp.where(free, 0.0, 0.5)).astype(jnp.float32)
-    return jnp.where(free, 0.0, jnp.where(surf, 1.0, 0.5)).astype(jnp.float32)
+        free = free & ~surf
+    else:
+        surf = surf & ~free
+    return free, surf, ~(free | surf)
+
+
+def carving_probability(n_free, n_surface, rule: str = "surface_wins") -> jax.Array:
+    """``[N]`` occupancy from carving counts: observed surface 1, carved free 0, never observed 0.5
+    (`carving_evidence` classes)."""
+    free, surf, _ = carving_evidence(n_free, n_surface, rule)
+    return jnp.where(surf, 1.0, jnp.where(free, 0.0, 0.5)).astype(jnp.float32)
 
 
 def carving_labels(n_free, n_surface, rule: str = "surface_wins") -> tuple[jax.Array, jax.Array]:
     """Self-supervised (label ``[N]`` in {0, 1}, known ``[N]`` bool) from carving counts."""
-    p = carving_probability(n_free, n_surface, rule)
-    return (p > 0.5).astype(jnp.float32), p != 0.5
+    free, surf, unknown = carving_evidence(n_free, n_surface, rule)
+    return surf.astype(jnp.float32), ~unknown
 
 
 def proxy_evidence(state: MapState) -> jax.Array:

@@ -1,0 +1,225 @@
+"""Episode settings: one dataclass, its size presets and rule sets, and the command-line flags made from it.
+
+    cfg = resolve(preset="cpu", rules="authors", n_beams=5)   # ExploreConfig
+    ExploreConfig() == PRESETS["cpu"]                          # the default is the cpu preset
+
+Sizes and rules are separate axes (DESIGN.md, "Presets"): a size preset (`PRESETS`: ``cpu``, ``paper``,
+``tiny``) fixes image sizes, proxy counts and buffers; a rule set (`RULES`: ``default``, ``authors``) fixes
+the imagined map's rules (`imagine.AUTHORS`: the paper's own). Any preset runs with either. Field-level
+overrides go on top. Every field carries its help text (``metadata["help"]``); `add_arguments` turns the
+fields into ``magijax explore`` / experiment flags (``--n-beams``, with the short aliases ``--nb`` /
+``--nd`` / ``--nf``), and `settings_table` into the reference table of docs/exploration.md (a test keeps
+the two equal).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import typing
+from pathlib import Path
+
+from .imagine import AUTHORS
+from .occupancy.backends import BACKENDS
+from .splat import MODES
+
+
+def _f(default, help: str, *aliases: str, choices=None):
+    return dataclasses.field(default=default, metadata={"help": help, "aliases": aliases, "choices": choices})
+
+
+@dataclasses.dataclass(frozen=True)
+class ExploreConfig:
+    """Settings of one episode (`explore`). Lengths are in units of the median proxy radius where that makes
+    them scale-free. The defaults are the ``cpu`` preset with the ``default`` rules."""
+
+    # sizes
+    plan_height: int = _f(64, "planning image height, px (the renderer's size)")
+    plan_width: int = _f(112, "planning image width, px")
+    sensor_height: int = _f(128, "depth camera height for the coverage metric, px")
+    sensor_width: int = _f(228, "depth camera width, px")
+    fov_y_deg: float = _f(60.0, "vertical field of view of both cameras, degrees")
+    n_proxies: int = _f(20_000, "Imagined Gaussians (proxy points sampled in the scene box)")
+    surface_capacity: int = _f(16_384, "slots of the map's surface buffer")
+    points_per_view: int = _f(512, "depth pixels back-projected into the surface buffer per view")
+    n_samples: int = _f(100_000, "true-surface samples of the coverage metric")
+    # search
+    n_beams: int = _f(10, "beams N_b (greedy: 1)", "--nb")
+    horizon: int = _f(10, "look-ahead moves N_d (greedy: 1)", "--nd")
+    replan_every: int = _f(1, "moves executed between replans N_f, <= N_d (greedy: 1)", "--nf")
+    safety_radii: float = _f(2.0, "planner collision radius, median proxy radii")
+    mode: str | None = _f(None, "renderer mode (None: the renderer's default, fast)", choices=(None, *MODES))
+    # imagined map
+    occupancy: str = _f("learned", "occupancy backend", choices=BACKENDS)
+    tolerance_radii: float = _f(2.0, "mark_observed / carving depth tolerance, median proxy radii")
+    online_lr: float = _f(1e-4, "AdamW rate of the online step on carving labels per plan (learned; 0: off)")
+    online_samples: int = _f(512, "labelled proxies per online step")
+    occupancy_budget: int | None = _f(2048, "proxies re-queried per step, stalest first (None: all)")
+    trust_carving: bool = _f(True, "carved-free proxies never seen as surface get opacity 0 (authors: off)")
+    fog: float = _f(0.15, "opacity in [0, 0.5] of proxies with no carving evidence (authors: 0)")
+    fade_seen_through: bool = _f(True, "novelty *= 1 - visibility after each real view (authors: off)")
+    mark_sensor_depth: bool = _f(True, "also mark Gaussians against the sensor's depth (authors: off)")
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            choices = f.metadata["choices"]
+            if choices is not None and getattr(self, f.name) not in choices:
+                raise ValueError(f"{f.name} must be one of {', '.join(map(str, choices))}, "
+                                 f"got {getattr(self, f.name)!r}")
+        if self.replan_every > self.horizon:
+            raise ValueError(f"replan_every (N_f = {self.replan_every}) must not exceed horizon "
+                             f"(N_d = {self.horizon})")
+        for name in ("plan_height", "plan_width", "sensor_height", "sensor_width", "n_proxies",
+                     "surface_capacity", "points_per_view", "n_samples", "n_beams", "horizon", "replan_every",
+                     "online_samples"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.occupancy_budget is not None and self.occupancy_budget < 1:
+            raise ValueError(f"occupancy_budget must be >= 1 or None, got {self.occupancy_budget}")
+        if not 0.0 <= self.fog <= 0.5:
+            raise ValueError(f"fog must lie in [0, 0.5] (above 0.5 it would be an obstacle), got {self.fog}")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+PRESETS = {
+    "cpu": ExploreConfig(),
+    "paper": ExploreConfig(plan_height=256, plan_width=456, sensor_height=256, sensor_width=456,
+                           n_proxies=800_000, surface_capacity=65_536, points_per_view=2048,
+                           occupancy_budget=None),
+    # small sizes for tests and smoke runs
+    "tiny": ExploreConfig(plan_height=24, plan_width=40, sensor_height=24, sensor_width=40, n_proxies=2_000,
+                          n_beams=3, horizon=3, surface_capacity=2048, points_per_view=128, n_samples=5_000),
+}
+RULES = {"default": {}, "authors": dict(AUTHORS)}
+
+
+def field_names() -> tuple[str, ...]:
+    return tuple(f.name for f in dataclasses.fields(ExploreConfig))
+
+
+def resolve(preset: str = "cpu", rules: str = "default", config: ExploreConfig | None = None,
+            **overrides) -> ExploreConfig:
+    """The `ExploreConfig` of a size preset (or ``config``), a rule set and field overrides (None values are
+    ignored, so unset command-line flags pass through)."""
+    if config is None:
+        if preset not in PRESETS:
+            raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+        config = PRESETS[preset]
+    if rules not in RULES:
+        raise ValueError(f"unknown rules {rules!r}; choose one of {', '.join(RULES)}")
+    unknown = set(overrides) - set(field_names())
+    if unknown:
+        raise ValueError(f"unknown explore settings {sorted(unknown)}; the settings are {', '.join(field_names())}")
+    given = {k: v for k, v in overrides.items() if v is not None}
+    return dataclasses.replace(config, **{**RULES[rules], **given})
+
+
+# ------------------------------------------------------------------------------------------ command line
+
+
+def _parser_of(tp):
+    """A string -> value parser for a field type (int, float, bool, str, optionally None)."""
+    args = typing.get_args(tp)
+    optional = type(None) in args
+    base = next((a for a in args if a is not type(None)), tp) if args else tp
+
+    def parse(text: str):
+        if optional and text.lower() in ("none", "null"):
+            return _NONE
+        if base is bool:
+            if text.lower() in ("1", "true", "yes", "on"):
+                return True
+            if text.lower() in ("0", "false", "no", "off"):
+                return False
+            raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+        try:
+            return base(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {base.__name__}{' or none' if optional else ''}, "
+                                             f"got {text!r}") from None
+
+    return parse
+
+
+class _NoneValue:
+    """An explicit ``none`` on the command line (so that an unset flag, None, stays distinguishable)."""
+
+    def __repr__(self):
+        return "none"
+
+
+_NONE = _NoneValue()
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add one flag per `ExploreConfig` field (``--field-name``, plus its aliases) and ``--preset`` /
+    ``--rules`` to ``parser``; unset flags keep the preset's value (`overrides_from`)."""
+    parser.add_argument("--preset", default="cpu", choices=list(PRESETS), help="size preset (default cpu)")
+    parser.add_argument("--rules", default="default", choices=list(RULES),
+                        help="imagined-map rules: default, or authors (the paper's own)")
+    group = parser.add_argument_group("settings (ExploreConfig; default: the preset's value)")
+    hints = typing.get_type_hints(ExploreConfig)
+    for f in dataclasses.fields(ExploreConfig):
+        flags = [f"--{f.name.replace('_', '-')}", *f.metadata["aliases"]]
+        choices = f.metadata["choices"]
+        help_ = f.metadata["help"] + (f" ({', '.join(map(str, choices))})" if choices else "")
+        group.add_argument(*flags, dest=f.name, default=None, type=_parser_of(hints[f.name]), help=help_,
+                           metavar=f.name.upper())
+
+
+def overrides_from(args: argparse.Namespace) -> dict:
+    """The fields set on the command line (``none`` -> None)."""
+    out = {}
+    for name in field_names():
+        v = getattr(args, name, None)
+        if v is not None:
+            out[name] = None if v is _NONE else v
+    return out
+
+
+def config_from(args: argparse.Namespace) -> ExploreConfig:
+    """The resolved config of parsed `add_arguments` flags."""
+    cfg = resolve(args.preset, args.rules)
+    return dataclasses.replace(cfg, **overrides_from(args))
+
+
+def settings_table() -> str:
+    """The Markdown reference table of every setting: flag, cpu / paper / tiny values, authors rule, help."""
+    rows = ["| setting | flag | cpu (default) | paper | tiny | authors | meaning |", "|---|---|---|---|---|---|---|"]
+    for f in dataclasses.fields(ExploreConfig):
+        vals = [repr(getattr(PRESETS[p], f.name)) for p in ("cpu", "paper", "tiny")]
+        auth = repr(AUTHORS[f.name]) if f.name in AUTHORS else ""
+        flags = ", ".join([f"`--{f.name.replace('_', '-')}`", *(f"`{a}`" for a in f.metadata["aliases"])])
+        rows.append(f"| `{f.name}` | {flags} | {' | '.join(vals)} | {auth} | {f.metadata['help']} |")
+    return "\n".join(rows)
+
+
+# ------------------------------------------------------------------------------------------ compile cache
+
+
+def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path:
+    """Turn on JAX's persistent compilation cache, so a second process skips most compiles.
+
+    The folder is ``path``, else ``$MAGIJAX_COMPILE_CACHE``, else ``$XDG_CACHE_HOME/magijax/jax`` (default
+    ``~/.cache/magijax/jax``). Returns it. Called by the CLI and the experiment scripts, not on import.
+    """
+    import jax
+
+    if path is None:
+        path = os.environ.get("MAGIJAX_COMPILE_CACHE")
+    if path is None:
+        base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+        path = Path(base) / "magijax" / "jax"
+    path = Path(path).expanduser()
+    path.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return path
+
+
+if __name__ == "__main__":  # python -m magijax.config: the settings table of docs/exploration.md
+    print(settings_table())

@@ -1,0 +1,65 @@
+"""One source of settings: presets, rule sets, the generated command-line flags and the docs table."""
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+import pytest
+
+from magijax.config import (PRESETS, RULES, ExploreConfig, add_arguments, config_from, field_names, resolve,
+                            settings_table)
+from magijax.imagine import AUTHORS
+
+
+def parse(*argv):
+    ap = argparse.ArgumentParser()
+    add_arguments(ap)
+    return config_from(ap.parse_args(list(argv)))
+
+
+def test_the_default_is_the_cpu_preset_and_authors_rules_apply_to_any_size():
+    assert ExploreConfig() == PRESETS["cpu"] == resolve()
+    assert set(AUTHORS) <= set(field_names())
+    for name, preset in PRESETS.items():
+        authors = resolve(name, "authors")
+        assert {k: getattr(authors, k) for k in AUTHORS} == AUTHORS
+        # only the rules change: the sizes stay the preset's
+        assert dataclasses.replace(authors, **{k: getattr(preset, k) for k in AUTHORS}) == preset
+    assert AUTHORS == dict(trust_carving=False, fog=0.0, fade_seen_through=False, mark_sensor_depth=False)
+    assert RULES["default"] == {}
+
+
+def test_every_field_is_a_flag_and_values_round_trip():
+    tiny = PRESETS["tiny"]
+    for f in dataclasses.fields(ExploreConfig):
+        v = getattr(PRESETS["paper"], f.name)
+        text = "none" if v is None else str(v)
+        got = parse("--preset", "tiny", f"--{f.name.replace('_', '-')}", text)
+        assert got == dataclasses.replace(tiny, **{f.name: v}), f.name
+    cfg = parse("--nb", "3", "--nd", "4", "--nf", "2", "--fog", "0", "--occupancy-budget", "none",
+                "--trust-carving", "false", "--rules", "authors")
+    assert (cfg.n_beams, cfg.horizon, cfg.replan_every, cfg.occupancy_budget) == (3, 4, 2, None)
+    assert cfg == dataclasses.replace(resolve("cpu", "authors"), n_beams=3, horizon=4, replan_every=2,
+                                      occupancy_budget=None)
+    with pytest.raises(SystemExit):
+        parse("--trust-carving", "maybe")
+
+
+def test_bad_settings_name_the_field():
+    with pytest.raises(ValueError, match="unknown explore settings"):
+        resolve(n_beam=3)
+    with pytest.raises(ValueError, match="replan_every"):
+        resolve(replan_every=11)
+    with pytest.raises(ValueError, match="fog"):
+        resolve(fog=0.6)
+    with pytest.raises(ValueError, match="occupancy must be one of"):
+        resolve(occupancy="perfect")
+    with pytest.raises(ValueError, match="unknown rules"):
+        resolve(rules="paper")
+    with pytest.raises(ValueError, match="n_proxies"):
+        resolve(n_proxies=0)
+
+
+def test_docs_settings_table_is_the_generated_one():
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "exploration.md").read_text()
+    assert settings_table() in doc, "regenerate with: python -m magijax.config"
