@@ -21,8 +21,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-POLICIES = ("magician", "greedy", "random", "frontier")
-SCENES = ("castle_60m", "vizdoom_my_way_home")
+from magijax.policies import POLICIES
+
+SCENES = ("castle_60m", "vizdoom_my_way_home")  # an outdoor and an indoor dev scene
 
 
 def run(args) -> None:

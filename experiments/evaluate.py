@@ -63,6 +63,18 @@ def run(args) -> None:
               f"refused {ep.refusals:3d}  {time.perf_counter() - t:6.1f} s", flush=True)
 
 
+def check_resume(args) -> None:
+    """Refuse to resume into ``--out`` when its finished episodes were run with other settings (steps or the
+    resolved config), which would mix two experiments in one table."""
+    want = args.config.to_dict()
+    for f in sorted(Path(args.out).glob("*/*_start*.json")):
+        m = json.loads(f.read_text())
+        if m.get("config") != want or m.get("steps") != args.steps:
+            diff = sorted(k for k in want if (m.get("config") or {}).get(k) != want[k])
+            raise SystemExit(f"{f} was run with other settings ({'steps, ' if m.get('steps') != args.steps else ''}"
+                             f"{', '.join(diff) or 'config'}); use another --out or the same settings")
+
+
 def claim(path: Path) -> bool:
     """Atomically claim one episode for this worker (workers take episodes from one shared queue)."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -173,6 +185,8 @@ def main():
     args.starts = [int(k) for k in args.starts.split(",") if k]
     if args.workers < 1:
         ap.error("--workers must be >= 1")
+    if args.shard is None:
+        check_resume(args)
     if not args.table_only:
         enable_compilation_cache()
         if args.workers > 1 and args.shard is None:

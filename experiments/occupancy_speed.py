@@ -53,7 +53,7 @@ def main(argv=None) -> dict:
     from magijax.occupancy.mapping import init_map, update_map
     from magijax.occupancy.train import make_online_train_step
     from magijax.scene import load_scene
-    from magijax.sensor import capture_depth
+    from magijax.sensor import DEFAULT_MAX_RANGE_FRACTION, capture_depth
 
     scene = load_scene("castle_60m")
     cam = Camera.from_fov(64, 112, 60.0)
@@ -67,7 +67,7 @@ def main(argv=None) -> dict:
     upd = jax.jit(update_map, static_argnums=(1,))
     state = init_map(args.capacity, 128, args.proxies, scene.scene_box)
     for i in range(args.views):
-        state = upd(state, cam, c2w[i], depth[i], proxies, tol, D.RANGE_FRACTION * scene.scale)
+        state = upd(state, cam, c2w[i], depth[i], proxies, tol, DEFAULT_MAX_RANGE_FRACTION * scene.scale)
     jax.block_until_ready(state)
 
     learned, params = load_backend("learned")
@@ -81,7 +81,7 @@ def main(argv=None) -> dict:
     load0 = os.getloadavg()
     t_learned, c_learned = timeit(lambda: q_learned(params, state, proxies), args.repeats)
     t_carving, _ = timeit(lambda: q_carving(state, proxies), args.repeats)
-    t_update, _ = timeit(lambda: upd(state, cam, c2w[0], depth[0], proxies, tol, D.RANGE_FRACTION * scene.scale),
+    t_update, _ = timeit(lambda: upd(state, cam, c2w[0], depth[0], proxies, tol, DEFAULT_MAX_RANGE_FRACTION * scene.scale),
                          args.repeats)
     t_online, c_online = timeit(lambda: online(params, opt_state, state, proxies, jax.random.PRNGKey(0)), args.repeats)
     load1 = os.getloadavg()

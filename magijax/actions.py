@@ -25,7 +25,6 @@ consulted here.
 
 from __future__ import annotations
 
-import math
 from typing import Any, Sequence
 
 import jax
@@ -33,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from .camera import pose_matrix
 from .gaussians import OCCUPIED
 
 # The drone pose grid (PAPER.md): elevation steps, azimuth steps over 360 deg, and the grid derived from the
@@ -78,13 +78,6 @@ def rotation_table(elevations_deg, azimuths_deg) -> np.ndarray:
     x = np.stack([np.sin(a), -np.cos(a), np.zeros_like(a)], -1)
     y = np.cross(z, x)
     return np.stack([x, y, z], -1).astype(np.float32)
-
-
-def pose_matrix(rotation, position) -> jax.Array:
-    """``[..., 4, 4]`` camera-to-world from ``rotation [..., 3, 3]`` and ``position [..., 3]``."""
-    top = jnp.concatenate([rotation, position[..., :, None]], axis=-1)
-    bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], jnp.float32), rotation.shape[:-2] + (1, 4))
-    return jnp.concatenate([top, bottom], axis=-2)
 
 
 class ActionSpace:

@@ -88,8 +88,16 @@ def c2w_from_angles(position, elevation_deg, azimuth_deg) -> jax.Array:
     x = jnp.stack([jnp.sin(a), -jnp.cos(a), jnp.zeros_like(a)], axis=-1)
     y = jnp.cross(z, x)
     rot = jnp.stack([x, y, z], axis=-1)  # columns are the camera axes in world coordinates
-    batch = rot.shape[:-2]
-    top = jnp.concatenate([rot, position[..., :, None] * jnp.ones(batch + (3, 1), jnp.float32)], axis=-1)
+    return pose_matrix(rot, position)
+
+
+def pose_matrix(rotation, position) -> jax.Array:
+    """``[..., 4, 4]`` camera-to-world from ``rotation [..., 3, 3]`` (columns: the camera axes in the world)
+    and ``position [..., 3]`` (broadcast to the rotation's batch shape)."""
+    rotation = jnp.asarray(rotation, jnp.float32)
+    batch = rotation.shape[:-2]
+    position = jnp.broadcast_to(jnp.asarray(position, jnp.float32), batch + (3,))
+    top = jnp.concatenate([rotation, position[..., :, None]], axis=-1)
     bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], jnp.float32), batch + (1, 4))
     return jnp.concatenate([top, bottom], axis=-2)
 

@@ -16,13 +16,36 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import os
 import typing
 from pathlib import Path
 
+from .gaussians import OCCUPIED
 from .imagine import AUTHORS
 from .occupancy.backends import BACKENDS
 from .splat import MODES
+
+
+def _is_instance(v, tp) -> bool:
+    """Whether ``v`` fits a field type: int (not bool), float (an int is fine), bool, str, or X | None."""
+    args = typing.get_args(tp)
+    if args:
+        return any(_is_instance(v, a) for a in args)
+    if tp is type(None):
+        return v is None
+    if tp is bool:
+        return isinstance(v, bool)
+    if tp is int:
+        return isinstance(v, int) and not isinstance(v, bool)
+    if tp is float:
+        return isinstance(v, (int, float)) and not isinstance(v, bool)
+    return isinstance(v, tp)
+
+
+def _type_name(tp) -> str:
+    args = typing.get_args(tp)
+    return " or ".join(_type_name(a) for a in args) if args else ("None" if tp is type(None) else tp.__name__)
 
 
 def _f(default, help: str, *aliases: str, choices=None):
@@ -62,23 +85,32 @@ class ExploreConfig:
     mark_sensor_depth: bool = _f(True, "also mark Gaussians against the sensor's depth (authors: off)")
 
     def __post_init__(self):
+        hints = typing.get_type_hints(ExploreConfig)
         for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if not _is_instance(v, hints[f.name]):
+                raise ValueError(f"{f.name} must be {_type_name(hints[f.name])}, got {v!r}")
             choices = f.metadata["choices"]
-            if choices is not None and getattr(self, f.name) not in choices:
-                raise ValueError(f"{f.name} must be one of {', '.join(map(str, choices))}, "
-                                 f"got {getattr(self, f.name)!r}")
-        if self.replan_every > self.horizon:
-            raise ValueError(f"replan_every (N_f = {self.replan_every}) must not exceed horizon "
-                             f"(N_d = {self.horizon})")
+            if choices is not None and v not in choices:
+                raise ValueError(f"{f.name} must be one of {', '.join(map(str, choices))}, got {v!r}")
         for name in ("plan_height", "plan_width", "sensor_height", "sensor_width", "n_proxies",
                      "surface_capacity", "points_per_view", "n_samples", "n_beams", "horizon", "replan_every",
                      "online_samples"):
-            if int(getattr(self, name)) < 1:
+            if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.occupancy_budget is not None and self.occupancy_budget < 1:
-            raise ValueError(f"occupancy_budget must be >= 1 or None, got {self.occupancy_budget}")
-        if not 0.0 <= self.fog <= 0.5:
-            raise ValueError(f"fog must lie in [0, 0.5] (above 0.5 it would be an obstacle), got {self.fog}")
+            raise ValueError(f"occupancy_budget must be >= 1 or None (all), got {self.occupancy_budget}")
+        if self.replan_every > self.horizon:
+            raise ValueError(f"replan_every (N_f = {self.replan_every}) must not exceed horizon "
+                             f"(N_d = {self.horizon})")
+        for name in ("tolerance_radii", "safety_radii", "online_lr"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {getattr(self, name)}")
+        if not 0.0 < self.fov_y_deg < 180.0:
+            raise ValueError(f"fov_y_deg must lie in (0, 180), got {self.fov_y_deg}")
+        if not 0.0 <= self.fog <= OCCUPIED:
+            raise ValueError(f"fog must lie in [0, {OCCUPIED}] (above it the fog would be an obstacle), "
+                             f"got {self.fog}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -93,7 +125,8 @@ PRESETS = {
     "tiny": ExploreConfig(plan_height=24, plan_width=40, sensor_height=24, sensor_width=40, n_proxies=2_000,
                           n_beams=3, horizon=3, surface_capacity=2048, points_per_view=128, n_samples=5_000),
 }
-RULES = {"default": {}, "authors": dict(AUTHORS)}
+# rule sets: the values of the rule fields (the default rules are ExploreConfig's own defaults)
+RULES = {"default": {k: getattr(ExploreConfig(), k) for k in AUTHORS}, "authors": dict(AUTHORS)}
 
 
 def field_names() -> tuple[str, ...]:
@@ -102,8 +135,8 @@ def field_names() -> tuple[str, ...]:
 
 def resolve(preset: str = "cpu", rules: str = "default", config: ExploreConfig | None = None,
             **overrides) -> ExploreConfig:
-    """The `ExploreConfig` of a size preset (or ``config``), a rule set and field overrides (None values are
-    ignored, so unset command-line flags pass through)."""
+    """The `ExploreConfig` of a size preset (or ``config``), a rule set and field overrides (a value of None
+    is a value: ``occupancy_budget=None`` queries every proxy)."""
     if config is None:
         if preset not in PRESETS:
             raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
@@ -113,8 +146,7 @@ def resolve(preset: str = "cpu", rules: str = "default", config: ExploreConfig |
     unknown = set(overrides) - set(field_names())
     if unknown:
         raise ValueError(f"unknown explore settings {sorted(unknown)}; the settings are {', '.join(field_names())}")
-    given = {k: v for k, v in overrides.items() if v is not None}
-    return dataclasses.replace(config, **{**RULES[rules], **given})
+    return dataclasses.replace(config, **{**RULES[rules], **overrides})
 
 
 # ------------------------------------------------------------------------------------------ command line

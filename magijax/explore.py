@@ -144,10 +144,12 @@ class _Statics:
     mode: str | None
 
 
-@functools.partial(jax.jit, static_argnames="st")
-def _observe(st: _Statics, agent: Agent, task: Task, c2w, depth) -> Agent:
-    g, belief = imagine.observe(st.rules, agent.gaussians, agent.belief, st.cam, c2w, depth, agent.gaussians.means,
-                                task.tolerance, task.max_range, st.mode)
+@functools.partial(jax.jit, static_argnames=("cam", "rules", "mode"))
+def _observe(cam: Camera, rules: imagine.ImagineConfig, mode: str | None, agent: Agent, task: Task, c2w,
+             depth) -> Agent:
+    # static: only what the observation depends on, so every policy shares one compiled program
+    g, belief = imagine.observe(rules, agent.gaussians, agent.belief, cam, c2w, depth, task.tolerance,
+                                task.max_range, mode)
     return agent.replace(gaussians=g, belief=belief)
 
 
@@ -256,6 +258,23 @@ def _execute(scene: Scene, space, pose, action: int, margin: float, moves: _Move
     return pose, True
 
 
+def _decide(s: _Setup, agent: Agent, queue: list, moves: _Moves, key) -> tuple[Agent, int, float]:
+    """The policy's next move (action, its imagined gain). A beam-search policy plans when ``queue`` (its
+    planned moves still to execute, consumed here) is empty and queues the plan's first N_f moves."""
+    st, refused, flown = s.statics, jnp.asarray(moves.refused), jnp.asarray(moves.flown)
+    if st.policy in PLANNING_POLICIES:
+        if not queue:
+            agent, p = _plan(st, agent, s.task, refused, flown, key)
+            acts, gs = np.asarray(p.actions), np.asarray(p.gains)
+            queue.extend((int(acts[i]), float(gs[i])) for i in range(min(int(p.n_steps), s.n_f)))
+        action, gain = queue.pop(0) if queue else (NO_ACTION, 0.0)
+    else:
+        agent, a = _act(st, agent, s.task, refused, flown, key)
+        action, gain = int(a), 0.0
+    jax.block_until_ready(agent)
+    return agent, action, gain
+
+
 def explore(scene: Scene | str, policy: str = "magician", steps: int = 100, seed: int = 0, *,
             start: int | None = None, preset: str = "cpu", rules: str = "default",
             config: ExploreConfig | None = None, progress: bool = False, keep_frames: bool = False,
@@ -280,6 +299,8 @@ def explore(scene: Scene | str, policy: str = "magician", steps: int = 100, seed
         raise ValueError(f"steps must be >= 1, got {steps}")
     cfg = resolve(preset, rules, config, **overrides)
     steps, seed = int(steps), int(seed)
+    if not 0 <= seed < 2**31:
+        raise ValueError(f"seed must lie in [0, 2^31), got {seed}")
     k_start = seed % len(scene.start_indices) if start is None else int(start)
     if not 0 <= k_start < len(scene.start_indices):
         raise ValueError(f"start must lie in [0, {len(scene.start_indices)}), got {start}")
@@ -319,29 +340,20 @@ def explore(scene: Scene | str, policy: str = "magician", steps: int = 100, seed
         points.append(pts)
         coverage[t] = tracker.update(pts)
         depth_p = capture_depth(scene, st.cam, c2w)
-        agent = _observe(st, agent, task, jnp.asarray(c2w), jnp.asarray(depth_p))
+        agent = _observe(st.cam, st.rules, st.mode, agent, task, jnp.asarray(c2w), jnp.asarray(depth_p))
         if t == steps:
             step_s[t] = time.perf_counter() - t0
             break
         key, k_act = jax.random.split(key)
         t_dec = time.perf_counter()
-        if policy in PLANNING_POLICIES:
-            if not queue:
-                agent, p = _plan(st, agent, task, jnp.asarray(moves.refused), jnp.asarray(moves.flown), k_act)
-                acts, gs = np.asarray(p.actions), np.asarray(p.gains)
-                queue = [(int(acts[i]), float(gs[i])) for i in range(min(int(p.n_steps), s.n_f))]
-            action, gain = queue.pop(0) if queue else (NO_ACTION, 0.0)
-        else:
-            agent, a = _act(st, agent, task, jnp.asarray(moves.refused), jnp.asarray(moves.flown), k_act)
-            action, gain = int(a), 0.0
-        jax.block_until_ready(agent)
+        agent, action, gain = _decide(s, agent, queue, moves, k_act)
         plan_s[t] = time.perf_counter() - t_dec
         actions[t], gains[t] = action, gain
         if action != NO_ACTION:
             pose, refused[t] = _execute(scene, space, agent.pose, action, s.margin, moves)
             agent = agent.replace(pose=pose)
             if refused[t]:
-                queue = []  # replan at once
+                queue.clear()  # replan at once
         step_s[t] = time.perf_counter() - t0
         if bar is not None:
             bar.update(1)

@@ -115,13 +115,13 @@ def init_belief(cfg: ImagineConfig, map_state: MapState, params=None) -> Belief:
     return Belief(map=map_state, params=params, opt_state=opt_state, loss=jnp.float32(0.0))
 
 
-def observe(cfg: ImagineConfig, g: Gaussians, belief: Belief, cam: Camera, c2w, depth, proxies, tolerance,
-            max_range, mode: str | None = None) -> tuple[Gaussians, Belief]:
+def observe(cfg: ImagineConfig, g: Gaussians, belief: Belief, cam: Camera, c2w, depth, tolerance, max_range,
+            mode: str | None = None) -> tuple[Gaussians, Belief]:
     """A real view: the map takes the sensor's ``depth [H, W]`` at ``c2w [4, 4]`` and the Gaussians lose
-    the novelty the view observed (module docstring). ``proxies [N, 3]`` are the map's carving points (the
-    Gaussians' means); ``tolerance`` and ``max_range`` are metres. One render of the Gaussians."""
+    the novelty the view observed (module docstring). The map's carving points are the Gaussians' means;
+    ``tolerance`` and ``max_range`` are metres. One render of the Gaussians."""
     mode = mode or DEFAULT_MODE
-    m = update_map(belief.map, cam, c2w, depth, proxies, tolerance, max_range)
+    m = update_map(belief.map, cam, c2w, depth, g.means, tolerance, max_range)
     if cfg.fade_seen_through:
         rendered, vis = observe_view(g, cam, c2w, mode=mode)
     else:
@@ -149,7 +149,7 @@ def refresh(cfg: ImagineConfig, g: Gaussians, belief: Belief, key) -> tuple[Gaus
     seen = m.seen_at > 0
     budget = n if cfg.budget is None else min(int(cfg.budget), n)
     if budget == n:
-        prob = jnp.where(seen, cfg.backend.query(params, m, g.means), 0.5)
+        prob = jnp.where(seen, cfg.backend.query(params, m, g.means), OCCUPIED)  # never seen: exactly 0.5
         g = g.with_occupancy(prob)
         m = m.replace(queried_at=jnp.where(seen, m.camera_count, m.queried_at))
     else:
@@ -158,7 +158,7 @@ def refresh(cfg: ImagineConfig, g: Gaussians, belief: Belief, key) -> tuple[Gaus
         # due proxies first (stalest first), then the other seen ones (stalest first), never-seen last
         score = jnp.where(seen, age + jnp.where(due, 1e6, 0.0), -1.0)
         _, rows = jax.lax.top_k(score, budget)
-        prob = jnp.where(seen[rows], cfg.backend.query_rows(params, m, g.means, rows), 0.5)
+        prob = jnp.where(seen[rows], cfg.backend.query_rows(params, m, g.means, rows), OCCUPIED)
         g = g.replace(opacity=g.opacity.at[rows].set(opacity_from_occupancy(prob)))
         m = m.replace(queried_at=m.queried_at.at[rows].set(jnp.where(seen[rows], m.camera_count,
                                                                     m.queried_at[rows])))

@@ -1,6 +1,8 @@
 """Shared fixtures: small procedural meshes with analytic geometry."""
 
+import atexit
 import os
+import shutil
 import tempfile
 
 import numpy as np
@@ -10,7 +12,9 @@ import trimesh
 from magijax.scene import load_scene
 
 # the CLI turns on JAX's persistent compilation cache; keep the tests' entries out of the user's cache folder
-os.environ.setdefault("MAGIJAX_COMPILE_CACHE", tempfile.mkdtemp(prefix="magijax-test-cache-"))
+if "MAGIJAX_COMPILE_CACHE" not in os.environ:
+    os.environ["MAGIJAX_COMPILE_CACHE"] = tempfile.mkdtemp(prefix="magijax-test-cache-")
+    atexit.register(shutil.rmtree, os.environ["MAGIJAX_COMPILE_CACHE"], ignore_errors=True)
 
 
 def square_mesh(half: float = 50.0, z: float = 0.0) -> trimesh.Trimesh:

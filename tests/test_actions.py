@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from magijax.actions import (DRONE_ACTIONS, ELEVATIONS_DEG, DronePose, drone_grid, empty_moves, legal_moves,
+from magijax.actions import (DRONE_ACTIONS, DronePose, drone_grid, empty_moves, legal_moves,
                              scene_action_space, segment_blocked, wheeled)
 from magijax.camera import c2w_from_angles
 

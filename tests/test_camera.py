@@ -3,8 +3,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from magijax.camera import (Camera, angles_from_c2w, c2w_from_angles, camera_to_world, depth_to_points,
-                            invert_c2w, look_at, pixel_rays, project, unproject, world_to_camera)
+from magijax.camera import (NEAR, Camera, angles_from_c2w, c2w_from_angles, camera_to_world, depth_to_points,
+                            invert_c2w, look_at, nearest_pixel, pixel_rays, project, unproject, world_to_camera)
 
 CAM = Camera.from_fov(36, 64, 60.0)
 
@@ -106,3 +106,20 @@ def test_look_at_and_vmap_jit():
         d = np.asarray(tgt[k] - pos[k])
         np.testing.assert_allclose(c2w[k, :3, 2], d / np.linalg.norm(d), atol=1e-6)
         assert np.all(np.isfinite(c2w[k]))
+
+
+def test_nearest_pixel_cells_edges_near_plane_and_far_off_axis():
+    """The pixel whose cell [j, j + 1) x [i, i + 1) holds the projection; outside the image, behind the near
+    plane or 1e12 px off-axis: not inside, and the clipped indices still address the image."""
+    cam = Camera(fx=10.0, fy=10.0, cx=8.0, cy=6.0, height=12, width=16)
+    c2w = jnp.eye(4)  # camera at the origin looking along +z (OpenCV axes = world axes)
+    uv = np.array([[0.0, 0.0], [15.999, 11.999], [16.0, 3.0], [-0.001, 3.0], [7.5, 12.0], [3.2, 4.7],
+                   [1e12, 5.0], [3.0, -1e12]])
+    z = np.array([2.0, 2.0, 2.0, 2.0, 2.0, NEAR, 2.0, 2.0])
+    pts = np.stack([(uv[:, 0] - 8.0) / 10.0 * z, (uv[:, 1] - 6.0) / 10.0 * z, z], -1)
+    row, col, depth, inside = (np.asarray(x) for x in nearest_pixel(cam, c2w, jnp.asarray(pts, jnp.float32)))
+    np.testing.assert_array_equal(inside, [True, True, False, False, False, False, False, False])
+    np.testing.assert_array_equal(col[:2], [0, 15])
+    np.testing.assert_array_equal(row[:2], [0, 11])
+    assert (row >= 0).all() and (row < 12).all() and (col >= 0).all() and (col < 16).all()
+    np.testing.assert_allclose(depth, z, rtol=1e-6)

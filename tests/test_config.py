@@ -26,16 +26,26 @@ def test_the_default_is_the_cpu_preset_and_authors_rules_apply_to_any_size():
         # only the rules change: the sizes stay the preset's
         assert dataclasses.replace(authors, **{k: getattr(preset, k) for k in AUTHORS}) == preset
     assert AUTHORS == dict(trust_carving=False, fog=0.0, fade_seen_through=False, mark_sensor_depth=False)
-    assert RULES["default"] == {}
+    assert RULES["default"] == {k: getattr(ExploreConfig(), k) for k in AUTHORS}
+    # a rule set is a set of values: the default rules undo the authors' ones
+    assert resolve(config=resolve("tiny", "authors"), rules="default") == PRESETS["tiny"]
+
+
+OTHER = dict(plan_height=30, plan_width=50, sensor_height=31, sensor_width=51, fov_y_deg=70.0, n_proxies=3000,
+             surface_capacity=4096, points_per_view=64, n_samples=6000, n_beams=4, horizon=5, replan_every=2,
+             safety_radii=1.5, mode="exact", occupancy="oracle", tolerance_radii=3.0, online_lr=0.001,
+             online_samples=256, occupancy_budget=None, trust_carving=False, fog=0.3, fade_seen_through=False,
+             mark_sensor_depth=False)
 
 
 def test_every_field_is_a_flag_and_values_round_trip():
     tiny = PRESETS["tiny"]
-    for f in dataclasses.fields(ExploreConfig):
-        v = getattr(PRESETS["paper"], f.name)
+    assert set(OTHER) == set(field_names())
+    for name, v in OTHER.items():
+        assert getattr(tiny, name) != v, name  # a flag that is parsed but ignored would fail below
         text = "none" if v is None else str(v)
-        got = parse("--preset", "tiny", f"--{f.name.replace('_', '-')}", text)
-        assert got == dataclasses.replace(tiny, **{f.name: v}), f.name
+        got = parse("--preset", "tiny", f"--{name.replace('_', '-')}", text)
+        assert got == dataclasses.replace(tiny, **{name: v}), name
     cfg = parse("--nb", "3", "--nd", "4", "--nf", "2", "--fog", "0", "--occupancy-budget", "none",
                 "--trust-carving", "false", "--rules", "authors")
     assert (cfg.n_beams, cfg.horizon, cfg.replan_every, cfg.occupancy_budget) == (3, 4, 2, None)
@@ -58,6 +68,15 @@ def test_bad_settings_name_the_field():
         resolve(rules="paper")
     with pytest.raises(ValueError, match="n_proxies"):
         resolve(n_proxies=0)
+    with pytest.raises(ValueError, match="horizon must be >= 1"):
+        resolve(horizon=0)
+    with pytest.raises(ValueError, match="safety_radii"):
+        resolve(safety_radii=-3.0)
+    with pytest.raises(ValueError, match="n_beams must be int"):
+        resolve(n_beams=2.5)
+    with pytest.raises(ValueError, match="trust_carving must be bool"):
+        resolve(trust_carving="false")
+    assert resolve(occupancy_budget=None).occupancy_budget is None  # None is a value, not "unset"
 
 
 def test_docs_settings_table_is_the_generated_one():

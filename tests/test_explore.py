@@ -58,6 +58,9 @@ def test_episode_is_deterministic_for_a_seed():
     c = explore(scene, "magician", steps=2, seed=4, start=1, preset="tiny", occupancy="oracle", n_beams=2, horizon=2)
     assert {k: f._cache_size() for k, f in compiled_programs().items()} == traces
     assert c.compile_s < a.compile_s and c.start == 1
+    # another policy compiles its own decision program but shares the observation program
+    explore(scene, "greedy", steps=1, seed=5, preset="tiny", occupancy="oracle")
+    assert compiled_programs()["observe"]._cache_size() == traces["observe"]
 
 
 def test_cli_episode_outputs_and_coverage_from_reconstruction(tmp_path):
@@ -67,6 +70,10 @@ def test_cli_episode_outputs_and_coverage_from_reconstruction(tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     assert set(METRICS_KEYS) <= set(m)
     assert m["steps"] == 5 and len(m["coverage"]) == 6 and len(m["c2w"]) == 6 and m["policy"] == "random"
+    from magijax.config import resolve
+
+    assert m["preset"] == "tiny" and m["rules"] == "default"
+    assert m["config"] == resolve("tiny", occupancy="carving").to_dict()  # the full resolved config
     cov = np.asarray(m["coverage"])
     assert np.all(np.diff(cov) >= 0) and m["final_coverage"] == cov[-1]
     scene = load_scene("castle_60m")

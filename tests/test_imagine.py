@@ -221,7 +221,7 @@ def test_observe_marks_against_the_rendered_and_sensor_depth_and_fades():
     by_both = mark_observed(g.replace(novelty=by_render), CAM, pose, depth, 0.5)
     faded = by_both * (1.0 - visibility(g, CAM, pose))
     authors = ImagineConfig(backend=ORACLE, **imagine.AUTHORS)
-    args = (CAM, pose, depth, jnp.asarray(proxies), 0.5, 30.0)
+    args = (CAM, pose, depth, 0.5, 30.0)
     got_a, bel_a = imagine.observe(authors, g, b, *args)
     got_d, _ = imagine.observe(ImagineConfig(backend=ORACLE), g, b, *args)
     np.testing.assert_array_equal(got_a.novelty, by_render)
@@ -229,3 +229,37 @@ def test_observe_marks_against_the_rendered_and_sensor_depth_and_fades():
     assert (np.asarray(by_render) == 1).sum() > (np.asarray(by_both) == 1).sum()  # the sensor marks more
     assert 0 < float(jnp.sum(by_both - faded))  # and the fade removes more
     assert int(bel_a.map.camera_count) == int(b.map.camera_count) + 1
+
+
+def test_observe_renders_the_gaussians_once_per_real_view(monkeypatch):
+    """Marking and fading share one render: counted while tracing, with the default and the authors' rules."""
+    _, _, state, belief, _ = setup()
+    calls = []
+
+    def counting(*a, **k):
+        calls.append(1)
+        return render(*a, **k)
+
+    import magijax.gain
+
+    monkeypatch.setattr(magijax.gain, "render", counting)
+    monkeypatch.setattr(imagine, "render", counting)
+    pose = c2w_from_angles(jnp.array([-6.0, 0.0, 5.0]), 0.0, 10.0)
+    for cfg in (ImagineConfig(backend=ORACLE), ImagineConfig(backend=ORACLE, **imagine.AUTHORS)):
+        calls.clear()
+        jax.make_jaxpr(lambda g, b: imagine.observe(cfg, g, b, CAM, pose, jnp.full((12, 16), 6.0), 0.5, 30.0))(
+            state.gaussians, belief)
+        assert len(calls) == 1, (cfg, len(calls))
+
+
+def test_explore_hands_every_rule_of_the_config_to_the_imagined_map():
+    from magijax.config import resolve
+    from magijax.explore import _setup
+    from magijax.scene import load_scene
+
+    cfg = resolve("tiny", occupancy="carving", occupancy_budget=77, trust_carving=False, fog=0.3,
+                  fade_seen_through=False, mark_sensor_depth=False, online_samples=33)
+    rules = _setup(load_scene("castle_60m"), cfg, "magician", 0).statics.rules
+    assert (rules.budget, rules.trust_carving, rules.fog, rules.fade_seen_through, rules.mark_sensor_depth,
+            rules.online_samples, rules.online_lr, rules.backend.name) == (77, False, 0.3, False, False, 33, 0.0,
+                                                                            "carving")

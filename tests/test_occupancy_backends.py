@@ -12,7 +12,7 @@ from conftest import square_mesh
 from magijax.camera import Camera, c2w_from_angles
 from magijax.occupancy import backends as B
 from magijax.occupancy import data as D
-from magijax.occupancy.mapping import carving_probability, init_map, update_map
+from magijax.occupancy.mapping import carving_evidence, carving_probability, init_map, update_map
 from magijax.occupancy.model import SMALL
 from magijax.scene import Scene, make_intersector
 from magijax.sensor import capture_depth
@@ -95,6 +95,12 @@ def test_carving_rules():
     np.testing.assert_array_equal(np.asarray(carving_probability(n_free, n_surface, "free_wins")), [0.5, 0, 1, 0])
     with pytest.raises(ValueError, match="carving rule"):
         carving_probability(n_free, n_surface, "vote")
+    # the classes behind both: exclusive, and unknown = no evidence at all, whatever the rule
+    for rule, free, surf in (("surface_wins", [0, 1, 0, 0], [0, 0, 1, 1]), ("free_wins", [0, 1, 0, 1], [0, 0, 1, 0])):
+        f, s_, u = (np.asarray(x) for x in carving_evidence(n_free, n_surface, rule))
+        np.testing.assert_array_equal(f, np.array(free, bool))
+        np.testing.assert_array_equal(s_, np.array(surf, bool))
+        np.testing.assert_array_equal(u, [True, False, False, False])
 
 
 def test_procedural_and_mesh_labels_are_inside_or_within_the_shell():

@@ -112,7 +112,7 @@ def test_cache_lookup_finds_hits_and_numbers_new_poses_by_first_appearance():
 def test_select_keeps_the_best_with_ties_dead_slots_and_parent_novelty():
     """Three slots, run-time N_b = 2: the two best candidates by parent value + gain are kept (a tie goes to
     the lower flat index), the third slot is dead (-inf, gain 0), and each kept beam carries its parent's
-    novelty (no depth: nothing is marked)."""
+    novelty marked with the depth of its own candidate (`mark_observed` from the new pose)."""
     p = small_problem(n_beams=2)
     n_act, n = SPACE.n_actions, G.novelty.shape[0]
     beams = P.init_beams(p, SPACE.state(START), G.novelty)
@@ -122,12 +122,62 @@ def test_select_keeps_the_best_with_ties_dead_slots_and_parent_novelty():
     assert not bool(valid[2 * n_act:].any())  # the dead beam expands to nothing
     gains = jnp.zeros(3 * n_act).at[n_act + 4].set(1.0).at[3].set(0.5).at[7].set(0.5)  # 1.5 (b1), 1.5, 1.5
     valid = valid.at[jnp.array([3, 7, n_act + 4])].set(True)
-    new, (parent, action, gain, _, _) = P.select(p, beams, nxt, valid, gains, jnp.zeros((3 * n_act, 12, 16)))
+    depth = jnp.zeros((3 * n_act, 12, 16)).at[7].set(50.0)  # only candidate 7's view sees anything
+    new, (parent, action, gain, pose, _) = P.select(p, beams, nxt, valid, gains, depth)
     np.testing.assert_array_equal(parent[:2], [0, 0])  # indices 3 and 7 beat n_act + 4 on the tie
     np.testing.assert_array_equal(action[:2], [3, 7])
     np.testing.assert_allclose(new.value, [1.5, 1.5, -np.inf])
     np.testing.assert_allclose(gain, [0.5, 0.5, 0.0])
-    np.testing.assert_allclose(new.novelty[:2], 0.1)
+    np.testing.assert_allclose(new.novelty[0], 0.1)  # candidate 3's view has no depth: nothing marked
+    want = mark_observed(G.replace(novelty=jnp.full(n, 0.1)), CAM, SPACE.c2w(P._tree_take(pose, 1)), depth[7], TOL)
+    np.testing.assert_array_equal(new.novelty[1], want)
+    assert 0 < int(jnp.sum(want == 0)) < n  # and that depth does mark some
+
+
+def test_expand_applies_first_ok_at_the_first_step_only():
+    p = small_problem(n_beams=1)
+    p = p.replace(first_ok=jnp.ones(SPACE.n_actions, bool).at[0].set(False).at[8].set(False))
+    beams = P.init_beams(p, SPACE.state(START), G.novelty)
+    _, v0 = P.expand(p, beams, 0)
+    _, v1 = P.expand(p, beams, 1)
+    _, ok = legal_moves(SPACE, SPACE.state(START), G, SAFETY)
+    np.testing.assert_array_equal(v1[:SPACE.n_actions], ok)
+    np.testing.assert_array_equal(v0[:SPACE.n_actions], np.asarray(ok) & np.asarray(p.first_ok))
+    assert bool(ok[8]) and not bool(v0[8])
+
+
+def test_cached_gains_equal_direct_renders_and_each_pose_renders_once():
+    """cache_insert + cached_gains give every valid candidate the gain `direct_gains` renders for it (the
+    gain is linear in novelty), with two beams of different novelty proposing the same poses."""
+    p = small_problem(n_beams=2, max_beams=2)
+    n = G.novelty.shape[0]
+    beams = P.init_beams(p, SPACE.state(START), G.novelty)
+    nov1 = np.ones(n, np.float32)
+    nov1[::3] = 0.0
+    beams = beams.replace(value=jnp.array([0.0, 0.0]), novelty=jnp.stack([G.novelty, jnp.asarray(nov1)]))
+    nxt, valid = P.expand(p, beams, 1)
+    direct, depth, n_direct = P.direct_gains(p, beams, nxt, valid)
+    keys = P.pose_keys(nxt, p.n_cand)
+    cache = P.init_cache(p, SPACE.state(START))
+    entry, first, n_new = P.cache_lookup(cache, keys, valid)
+    cache = P.cache_insert(p, cache, nxt, keys, first, n_new)
+    assert int(n_new) == int(n_direct) // 2 and int(cache.size) == int(n_new)  # both beams share the poses
+    np.testing.assert_allclose(P.cached_gains(cache, entry, beams.novelty, valid), direct, rtol=1e-4, atol=1e-3)
+    safe = np.minimum(np.asarray(entry), cache.keys.shape[0] - 1)
+    np.testing.assert_array_equal(np.asarray(cache.depth)[safe][np.asarray(valid)], np.asarray(depth)[np.asarray(valid)])
+    assert float(jnp.max(direct)) > 0
+
+
+def test_pose_keys_are_exact_and_map_compacted_visits_only_flagged_rows():
+    poses = DronePose(index=jnp.array([[1, 0, 0, 2, 2], [1, 0, 0, 2, 3], [1, 0, 0, 2, 2]]))
+    k = P.pose_keys(poses, 3)
+    assert (k[0] == k[2]).all() and not (k[0] == k[1]).all()
+    todo = jnp.array([False, True, False, True, True])
+    write = lambda acc, k, base, out: acc.at[k].set(out, mode="drop")  # noqa: E731
+    for per_batch in (1, 2, 4):
+        got = P.map_compacted(lambda x: 10.0 * x, (jnp.arange(5.0),), todo, jnp.sum(todo), jnp.zeros(5), write,
+                              per_batch)
+        np.testing.assert_array_equal(got, [0.0, 10.0, 0.0, 30.0, 40.0])
 
 
 def test_backtrack_follows_the_pointers_to_the_start():

@@ -49,13 +49,12 @@ from scipy.spatial import cKDTree
 
 from ..camera import Camera, look_at
 from ..scene import Scene, clear_of_geometry, load_scene, make_intersector
-from ..sensor import capture_depth
+from ..sensor import DEFAULT_MAX_RANGE_FRACTION, capture_depth
 from ..truth import SHELL_FRACTION, mesh_occupancy
 from . import features as F
-from .mapping import carving_probability, init_map, update_map
+from .mapping import init_map, update_map
 
 NEAR_SIGMA_FRACTION = 0.02 # std of the near-surface query noise, x S
-RANGE_FRACTION = 3.0       # sensor range, x S (sensor.DEFAULT_MAX_RANGE_FRACTION)
 DATA_CAMERA = Camera.from_fov(48, 84, 60.0)
 
 # Validation scenes are never trained on (castle_60m is the demo scene: it measures generalisation honestly).
@@ -376,13 +375,13 @@ def make_example(task: Task, dcfg: DataConfig, rng: np.random.Generator) -> dict
     n = _n_views(dcfg, rng)
     clustered = rng.random() < 0.5
     c2w = sample_views(task, n, rng, clustered)
-    depth = capture_depth(scene, DATA_CAMERA, c2w, max_range=RANGE_FRACTION * scene.scale)
+    depth = capture_depth(scene, DATA_CAMERA, c2w, max_range=DEFAULT_MAX_RANGE_FRACTION * scene.scale)
     for _ in range(5):  # replace views that see almost nothing
         bad = np.flatnonzero((depth > 0).mean(axis=(1, 2)) < 0.02)
         if len(bad) == 0:
             break
         c2w[bad] = sample_views(task, len(bad), rng, False)
-        depth[bad] = capture_depth(scene, DATA_CAMERA, c2w[bad], max_range=RANGE_FRACTION * scene.scale)
+        depth[bad] = capture_depth(scene, DATA_CAMERA, c2w[bad], max_range=DEFAULT_MAX_RANGE_FRACTION * scene.scale)
     queries, near = draw_queries(task, dcfg.n_queries, rng)
     labels = task.occupied(queries)
     vmax = dcfg.max_views
@@ -391,7 +390,7 @@ def make_example(task: Task, dcfg: DataConfig, rng: np.random.Generator) -> dict
     depths[:n], poses[:n] = depth, c2w
     ok = np.arange(vmax) < n
     state = _build_map(DATA_CAMERA, depths, poses, ok, queries.astype(np.float32), scene.scene_box.astype(np.float32),
-                       np.float32(task.shell), np.float32(RANGE_FRACTION * scene.scale),
+                       np.float32(task.shell), np.float32(DEFAULT_MAX_RANGE_FRACTION * scene.scale),
                        jax.random.PRNGKey(int(rng.integers(2 ** 31))), capacity=dcfg.capacity,
                        history=dcfg.history, points_per_view=dcfg.points_per_view)
     centre, radius = np.asarray(state.centre), float(state.radius)
@@ -447,7 +446,7 @@ def generate_split(split: str, n_examples: int, dcfg: DataConfig, cache_dir="run
     from tqdm import tqdm
 
     key = json.dumps({"split": split, "n": n_examples, "cfg": dcfg.to_dict(), "seed": seed,
-                      "n_procedural": n_procedural, "shell": SHELL_FRACTION, "v": 3}, sort_keys=True)
+                      "n_procedural": n_procedural, "shell": SHELL_FRACTION, "v": 4}, sort_keys=True)
     tag = hashlib.sha256(key.encode()).hexdigest()[:10]
     cache = Path(cache_dir)
     cache.mkdir(parents=True, exist_ok=True)
