@@ -131,25 +131,10 @@ def test_gain_contribution_against_brute_force_and_the_gain_itself():
 
 
 def _brute_visibility(means, radii, opacity, cam, c2w):
-    """float64: per Gaussian, sum_p T_i(p) alpha_i(p) / sum_p alpha_i(p), with DESIGN's alpha (0.99 clamp,
-    1/255 cut) and front-to-back compositing by z."""
-    pc = np.asarray(world_to_camera(c2w, jnp.asarray(means)), np.float64)
-    z = pc[:, 2]
-    u = cam.fx * pc[:, 0] / z + cam.cx
-    v = cam.fy * pc[:, 1] / z + cam.cy
-    s = np.maximum(cam.fx * radii / z, 0.3)
-    jj, ii = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
-    d2 = (jj[None] - u[:, None, None]) ** 2 + (ii[None] - v[:, None, None]) ** 2
-    a = np.minimum(0.99, opacity[:, None, None] * np.exp(-d2 / (2 * s[:, None, None] ** 2)))
-    a = np.where(a >= 1 / 255, a, 0.0)
-    order = np.argsort(z)
-    t = np.ones((cam.height, cam.width))
-    seen = np.zeros(len(z))
-    for i in order:
-        seen[i] = np.sum(t * a[i])
-        t = t * (1 - a[i])
+    """float64: per Gaussian, sum_p T_i(p) alpha_i(p) / sum_p alpha_i(p) (`_brute_weights`)."""
+    ta, a = _brute_weights(means, radii, opacity, cam, c2w)
     mass = np.sum(a, axis=(1, 2))
-    return np.where(mass > 0, seen / np.maximum(mass, 1e-300), 0.0)
+    return np.where(mass > 0, np.sum(ta, axis=(1, 2)) / np.maximum(mass, 1e-300), 0.0)
 
 
 def test_visibility_against_brute_force():
