@@ -16,6 +16,7 @@ import jax
 import numpy as np
 
 from magijax import Camera, capture_depth, load_scene
+from magijax.actions import scene_action_space
 from magijax.camera import look_at
 from magijax.metrics import surface_samples
 
@@ -41,9 +42,10 @@ def main():
     cam = Camera.from_fov(args.height, args.width, 60.0)
     # 20 seeded poses at random grid cells, each looking at a random true-surface point, so rays hit
     rng = np.random.default_rng(0)
-    idx = np.stack([rng.integers(0, n, 20) for n in scene.grid_shape], 1)
+    idx = np.stack([rng.integers(0, n, 20) for n in scene.grid_shape] + [np.zeros(20, int)] * 2, 1)
     targets = surface_samples(scene, 20, seed=1)
-    poses = np.asarray(jax.vmap(look_at)(scene.grid_position(idx), targets))
+    space = scene_action_space(scene)
+    poses = np.asarray(jax.vmap(look_at)(space.position(space.state(idx)), targets))
     print(f"scene {scene.name} ({len(scene.mesh.faces)} faces), image {args.height} x {args.width}, "
           f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, load {os.getloadavg()[0]:.2f}")
     print(f"{'poses/call':>10s} {'rays':>9s} {'hit %':>6s} {'ms/call':>9s} {'Mrays/s':>8s}")

@@ -108,8 +108,6 @@ class Scene:
     settings_source: str
     settings: dict
 
-    elevations_deg: tuple[float, ...] = ELEVATIONS_DEG
-    n_azimuth: int = N_AZIMUTH
     intersector: Any = dataclasses.field(default=None, repr=False, compare=False)
 
     def __post_init__(self):
@@ -120,21 +118,6 @@ class Scene:
     def scale(self) -> float:
         """S: mean extent of the scene box (PAPER.md); d_th = S / 2."""
         return float(np.mean(self.scene_box[1] - self.scene_box[0]))
-
-    @property
-    def cell_size(self) -> np.ndarray:
-        """``[3]`` size of one pose-grid cell in metres."""
-        return (self.camera_box[1] - self.camera_box[0]) / np.asarray(self.grid_shape, np.float64)
-
-    def grid_position(self, index) -> np.ndarray:
-        """World position ``[..., 3]`` of cell-centre grid indices ``[..., 3]``."""
-        idx = np.asarray(index, np.float64)
-        return self.camera_box[0] + (idx + 0.5) * self.cell_size
-
-    def pose_angles(self, index) -> tuple[np.ndarray, np.ndarray]:
-        """(elevation_deg, azimuth_deg) of pose indices ``[..., 5]``."""
-        idx = np.asarray(index)
-        return (np.asarray(self.elevations_deg)[idx[..., 3]], idx[..., 4] * (360.0 / self.n_azimuth))
 
     def pose_c2w(self, index) -> np.ndarray:
         """Camera-to-world ``[..., 4, 4]`` float32 of pose indices ``[..., 5]``: the drone action space's
