@@ -241,7 +241,7 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path:
     import jax
 
     if path is None:
-        path = os.environ.get("MAGIJAX_COMPILE_CACHE")
+        path = os.environ.get("MAGIJAX_COMPILE_CACHE") or None  # an empty variable counts as unset
     if path is None:
         base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
         path = Path(base) / "magijax" / "jax"

@@ -12,7 +12,7 @@ import trimesh
 from magijax.scene import load_scene
 
 # the CLI turns on JAX's persistent compilation cache; keep the tests' entries out of the user's cache folder
-if "MAGIJAX_COMPILE_CACHE" not in os.environ:
+if not os.environ.get("MAGIJAX_COMPILE_CACHE"):
     os.environ["MAGIJAX_COMPILE_CACHE"] = tempfile.mkdtemp(prefix="magijax-test-cache-")
     atexit.register(shutil.rmtree, os.environ["MAGIJAX_COMPILE_CACHE"], ignore_errors=True)
 
