@@ -43,7 +43,8 @@ from .camera import Camera
 from .config import ExploreConfig, resolve
 from .gaussians import Gaussians, radii_from_knn, sample_proxies
 from .metrics import CoverageTracker, auc as auc_of
-from .occupancy.backends import load_backend
+from .occupancy.backends import default_checkpoint, load_backend
+from .occupancy.model import read_checkpoint_info
 from .occupancy.mapping import init_map
 from .planner import PlannerConfig, PlanState
 from .policies import (PLANNING_POLICIES, check_policy, frontier_action, make_plan_step, proxy_neighbours,
@@ -68,6 +69,7 @@ class Episode:
       step_s, plan_s: ``[steps + 1]`` wall seconds of each whole step and of its decision.
       compile_s: the first decision's wall time (compiles included, or cache loads).
       config: the full resolved `ExploreConfig` (``preset`` and ``rules`` name where it came from).
+      checkpoint: the learned backend's checkpoint (``path``, ``weights_sha256``); None for other backends.
       points: ``[M, 3]`` the reconstruction (every back-projected sensor point).
     """
 
@@ -91,6 +93,7 @@ class Episode:
     config: dict
     preset: str = "cpu"
     rules: str = "default"
+    checkpoint: dict | None = None
     points: np.ndarray = dataclasses.field(repr=False, default=None)
 
     def metrics(self) -> dict:
@@ -101,7 +104,7 @@ class Episode:
                 "gains": self.gains.tolist(), "refusals": self.refusals, "refused": self.refused.tolist(),
                 "wall_s": self.wall_s, "compile_s": self.compile_s, "plan_s": self.plan_s.tolist(),
                 "step_s": self.step_s.tolist(), "preset": self.preset, "rules": self.rules,
-                "config": self.config}
+                "config": self.config, "checkpoint": self.checkpoint}
 
 
 # ------------------------------------------------------------------------------------------ device side
@@ -189,6 +192,7 @@ def compiled_programs() -> dict:
 
 @dataclasses.dataclass
 class _Setup:
+    checkpoint: dict | None
     statics: _Statics
     task: Task
     agent: Agent
@@ -222,7 +226,11 @@ def _setup(scene: Scene, cfg: ExploreConfig, policy: str, seed: int) -> _Setup:
     agent = Agent(gaussians=Gaussians.from_proxies(proxies, np.full(len(proxies), 0.5, np.float32), radii=radii),
                   belief=imagine.init_belief(rules, map0, params), pose=None, target=jnp.int32(-1),
                   abandoned=jnp.zeros(cfg.n_proxies, bool))
-    return _Setup(statics=statics, task=task, agent=agent, cam_sensor=cam_sensor, n_f=nf,
+    checkpoint = None
+    if cfg.occupancy == "learned":
+        path = default_checkpoint()
+        checkpoint = {"path": str(path), "weights_sha256": read_checkpoint_info(path)["weights_sha256"]}
+    return _Setup(checkpoint=checkpoint, statics=statics, task=task, agent=agent, cam_sensor=cam_sensor, n_f=nf,
                   margin=0.5 * scene.ground_clearance)
 
 
@@ -366,7 +374,8 @@ def explore(scene: Scene | str, policy: str = "magician", steps: int = 100, seed
                  auc=auc_of(coverage), final_coverage=float(coverage[-1]), c2w=c2w_hist, actions=actions,
                  gains=gains, refused=refused, refusals=int(refused.sum()), step_s=step_s, plan_s=plan_s,
                  wall_s=time.perf_counter() - t_wall, compile_s=float(plan_s[0]), config=cfg.to_dict(),
-                 preset=preset if config is None else "custom", rules=rules, points=np.concatenate(points))
+                 preset=preset if config is None else "custom", rules=rules, checkpoint=s.checkpoint,
+                 points=np.concatenate(points))
     if keep_frames:
         ep.frames = frames
     return ep

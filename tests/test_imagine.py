@@ -263,3 +263,12 @@ def test_explore_hands_every_rule_of_the_config_to_the_imagined_map():
     assert (rules.budget, rules.trust_carving, rules.fog, rules.fade_seen_through, rules.mark_sensor_depth,
             rules.online_samples, rules.online_lr, rules.backend.name) == (77, False, 0.3, False, False, 33, 0.0,
                                                                             "carving")
+    # the learned backend's episode records which weights it ran (metrics.json "checkpoint")
+    import json
+
+    from magijax.occupancy.backends import default_checkpoint
+
+    learned = _setup(load_scene("castle_60m"), resolve("tiny"), "random", 0)
+    info = json.loads(default_checkpoint().with_suffix(".json").read_text())
+    assert learned.checkpoint == {"path": str(default_checkpoint()), "weights_sha256": info["weights_sha256"]}
+    assert learned.statics.rules.online_lr == resolve("tiny").online_lr
