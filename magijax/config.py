@@ -133,20 +133,28 @@ def field_names() -> tuple[str, ...]:
     return tuple(f.name for f in dataclasses.fields(ExploreConfig))
 
 
-def resolve(preset: str = "cpu", rules: str = "default", config: ExploreConfig | None = None,
+def resolve(preset: str = "cpu", rules: str | None = None, config: ExploreConfig | None = None,
             **overrides) -> ExploreConfig:
-    """The `ExploreConfig` of a size preset (or ``config``), a rule set and field overrides (a value of None
-    is a value: ``occupancy_budget=None`` queries every proxy)."""
+    """The `ExploreConfig` of a size preset (or ``config``), a rule set and field overrides, applied in that
+    order. ``rules`` None: the ``default`` rules on a preset, and ``config``'s own rules as they are. A value
+    of None in ``overrides`` is a value (``occupancy_budget=None`` queries every proxy)."""
     if config is None:
         if preset not in PRESETS:
             raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
         config = PRESETS[preset]
-    if rules not in RULES:
+        rules = "default" if rules is None else rules
+    if rules is not None and rules not in RULES:
         raise ValueError(f"unknown rules {rules!r}; choose one of {', '.join(RULES)}")
     unknown = set(overrides) - set(field_names())
     if unknown:
         raise ValueError(f"unknown explore settings {sorted(unknown)}; the settings are {', '.join(field_names())}")
-    return dataclasses.replace(config, **{**RULES[rules], **overrides})
+    return dataclasses.replace(config, **{**(RULES[rules] if rules else {}), **overrides})
+
+
+def rules_name(config: ExploreConfig) -> str:
+    """The rule set a config's rule fields are (``default``, ``authors``), or ``custom``."""
+    values = {k: getattr(config, k) for k in AUTHORS}
+    return next((name for name, rule in RULES.items() if rule == values), "custom")
 
 
 # ------------------------------------------------------------------------------------------ command line

@@ -40,7 +40,7 @@ from flax import struct
 from . import imagine
 from .actions import NO_ACTION, empty_moves, known_move, scene_action_space
 from .camera import Camera
-from .config import ExploreConfig, resolve
+from .config import ExploreConfig, resolve, rules_name
 from .gaussians import Gaussians, radii_from_knn, sample_proxies
 from .metrics import CoverageTracker, auc as auc_of
 from .occupancy.backends import default_checkpoint, load_backend
@@ -284,7 +284,7 @@ def _decide(s: _Setup, agent: Agent, queue: list, moves: _Moves, key) -> tuple[A
 
 
 def explore(scene: Scene | str, policy: str = "magician", steps: int = 100, seed: int = 0, *,
-            start: int | None = None, preset: str = "cpu", rules: str = "default",
+            start: int | None = None, preset: str = "cpu", rules: str | None = None,
             config: ExploreConfig | None = None, progress: bool = False, keep_frames: bool = False,
             **overrides) -> Episode:
     """Run one episode and return its `Episode`.
@@ -295,8 +295,8 @@ def explore(scene: Scene | str, policy: str = "magician", steps: int = 100, seed
       steps: moves (the episode captures ``steps + 1`` views).
       seed: seeds proxies, the map's subsampling, random moves; the start pose is ``start`` or
         ``seed % len(scene.start_indices)``.
-      preset: size preset, "cpu" (default), "paper" or "tiny"; rules: "default" or "authors" (`config.RULES`);
-        ``config`` replaces the preset; ``ExploreConfig`` fields given as keywords (n_beams=, horizon=,
+      preset: size preset, "cpu" (default), "paper" or "tiny"; rules: "default" or "authors" (`config.RULES`;
+        None: "default" on a preset, ``config``'s own rules with ``config``); ``config`` replaces the preset; ``ExploreConfig`` fields given as keywords (n_beams=, horizon=,
         replan_every=, occupancy=, ...) override both (`config.resolve`).
       progress: show a progress bar.  keep_frames: keep shaded RGB + depth of the sensor in ``ep.frames``.
     """
@@ -374,7 +374,7 @@ def explore(scene: Scene | str, policy: str = "magician", steps: int = 100, seed
                  auc=auc_of(coverage), final_coverage=float(coverage[-1]), c2w=c2w_hist, actions=actions,
                  gains=gains, refused=refused, refusals=int(refused.sum()), step_s=step_s, plan_s=plan_s,
                  wall_s=time.perf_counter() - t_wall, compile_s=float(plan_s[0]), config=cfg.to_dict(),
-                 preset=preset if config is None else "custom", rules=rules, checkpoint=s.checkpoint,
+                 preset=preset if config is None else "custom", rules=rules_name(cfg), checkpoint=s.checkpoint,
                  points=np.concatenate(points))
     if keep_frames:
         ep.frames = frames

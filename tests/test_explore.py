@@ -66,14 +66,17 @@ def test_episode_is_deterministic_for_a_seed():
 def test_cli_episode_outputs_and_coverage_from_reconstruction(tmp_path):
     out = tmp_path / "ep"
     assert main(["explore", "--preset", "tiny", "--steps", "5", "--policy", "random", "--occupancy", "carving",
-                 "--seed", "1", "--quiet", "--out", str(out), "--export", "nerfstudio"]) == 0
+                 "--seed", "1", "--quiet", "--out", str(out), "--export", "nerfstudio", "--rules", "authors",
+                 "--fog", "0.05"]) == 0
     m = json.loads((out / "metrics.json").read_text())
     assert set(METRICS_KEYS) <= set(m)
     assert m["steps"] == 5 and len(m["coverage"]) == 6 and len(m["c2w"]) == 6 and m["policy"] == "random"
     from magijax.config import resolve
 
-    assert m["preset"] == "tiny" and m["rules"] == "default"
-    assert m["config"] == resolve("tiny", occupancy="carving").to_dict()  # the full resolved config
+    assert m["preset"] == "tiny" and m["rules"] == "authors"
+    # the full resolved config: the preset, then the rule set, then the flags
+    assert m["config"] == resolve("tiny", "authors", occupancy="carving", fog=0.05).to_dict()
+    assert m["config"]["fog"] == 0.05 and m["config"]["trust_carving"] is False
     cov = np.asarray(m["coverage"])
     assert np.all(np.diff(cov) >= 0) and m["final_coverage"] == cov[-1]
     scene = load_scene("castle_60m")
