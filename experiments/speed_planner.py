@@ -3,7 +3,7 @@
     python experiments/speed_planner.py [--scene castle_60m] [--n-gaussians 20000] [--height 64]
         [--width 112] [--beams 10] [--horizon 10] [--repeats 5] [--loop-repeats 2] [--mode fast]
 
-Setting (the `cpu` preset of DESIGN.md): drone space over the scene's pose grid, N_b = N_d = 10, one
+Setting (the `cpu` preset): drone space over the scene's pose grid, N_b = N_d = 10, one
 planning image of 64 x 112 (60 deg vertical FoV), 20k Imagined Gaussians. No occupancy model is involved:
 half the Gaussians are true-surface samples (jittered by 0.5% of S) with occupancy 0.8, half are uniform
 free-space proxies in the scene box at occupancy 0.5 (transparent, as never-seen proxies are), so the

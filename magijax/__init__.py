@@ -1,6 +1,6 @@
 """magijax: MAGICIAN active mapping in pure, jit-compiled JAX.
 
-The public API of DESIGN.md and the few types a user needs; everything else stays importable from its module
+The public API (README.md, docs/) and the few types a user needs; everything else stays importable from its module
 (`magijax.planner`, `magijax.imagine`, `magijax.config`, ...). Names load on first use (PEP 562), so importing
 one submodule (say `magijax.actions`, pure JAX) does not pull in the others (`magijax.scene` needs trimesh).
 Pipeline: sensor -> map -> occupancy -> Gaussians -> render / gain -> plan -> act.

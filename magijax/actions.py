@@ -1,6 +1,6 @@
 """Action spaces of the paper's agents and collision tests on imagined occupancy.
 
-Two spaces (PAPER.md, Table 1), both pure JAX pytrees whose ``step`` / ``c2w`` work under ``jit`` and
+Two spaces (the paper, Table 1), both pure JAX pytrees whose ``step`` / ``c2w`` work under ``jit`` and
 ``vmap``:
 
 - `drone_grid`: the Macarons-style drone. Poses are grid indices ``(ix, iy, iz, i_elev, i_azim)``: positions
@@ -35,7 +35,7 @@ from flax import struct
 from .camera import pose_matrix
 from .gaussians import OCCUPIED
 
-# The drone pose grid (PAPER.md): elevation steps, azimuth steps over 360 deg, and the grid derived from the
+# The drone pose grid (the paper): elevation steps, azimuth steps over 360 deg, and the grid derived from the
 # scene scale S when a scene's settings do not give one (`grid_shape`; `scene.derive_settings` uses it too).
 ELEVATIONS_DEG = (-60.0, -30.0, 0.0, 30.0, 60.0)
 N_AZIMUTH = 10
@@ -321,7 +321,7 @@ class Wheeled(ActionSpace):
 
 def wheeled(box_min, box_max, *, height: float = 1.25, floor_z: float | None = None, forward: float = 0.065,
             turn_deg: float = 10.0, scale: float = 1.0) -> Wheeled:
-    """The wheeled-robot space (PAPER.md Table 1): forward ``forward * scale`` metres (6.5 cm), turn
+    """The wheeled-robot space (the paper's Table 1): forward ``forward * scale`` metres (6.5 cm), turn
     +-``turn_deg`` (10 deg), camera ``height * scale`` (1.25 m) above ``floor_z`` (default: ``box_min`` z).
 
     ``scale`` converts the paper's metric settings to a scaled scene (Macarons scenes are x10).

@@ -1,6 +1,6 @@
 """Pinhole camera, camera-to-world poses and projection.
 
-Conventions (DESIGN.md):
+Conventions (docs/foundation.md):
 - World is Z-up, metres.
 - Camera frame is OpenCV: x right, y down, z forward. A pose is a camera-to-world matrix ``c2w: [4, 4]``.
 - Pixel (row i, column j) has its centre at image coordinates ``(u, v) = (j + 0.5, i + 0.5)``;

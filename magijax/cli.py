@@ -134,10 +134,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--policy", default="magician", choices=list(POLICIES))
     e.add_argument("--steps", type=int, default=100)
     e.add_argument("--seed", type=int, default=0)
-    e.add_argument("--start", type=int, default=None, help="start pose index (default: seed modulo 5)")
+    e.add_argument("--start", type=int, default=None, help="start pose index (default: seed modulo the number of start poses)")
     e.add_argument("--compile-cache", default=None,
                    help="folder of JAX's persistent compilation cache (default $MAGIJAX_COMPILE_CACHE or "
-                        "~/.cache/magijax/jax)")
+                        "$XDG_CACHE_HOME/magijax/jax, ~/.cache/magijax/jax)")
     e.add_argument("--export", default=None, choices=["nerfstudio"], help="also write the frames for nerfstudio")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
     e.add_argument("--out", default=None, help="output folder (default runs/SCENE_POLICY_seedS)")

@@ -3,7 +3,7 @@
     cfg = resolve(preset="cpu", rules="authors", n_beams=5)   # ExploreConfig
     ExploreConfig() == PRESETS["cpu"]                          # the default is the cpu preset
 
-Sizes and rules are separate axes (DESIGN.md, "Presets"): a size preset (`PRESETS`: ``cpu``, ``paper``,
+Sizes and rules are separate axes (docs/exploration.md): a size preset (`PRESETS`: ``cpu``, ``paper``,
 ``tiny``) fixes image sizes, proxy counts and buffers; a rule set (`RULES`: ``default``, ``authors``) fixes
 the imagined map's rules (`imagine.AUTHORS`: the paper's own). Any preset runs with either. Field-level
 overrides go on top. Every field carries its help text (``metadata["help"]``); `add_arguments` turns the

@@ -1,4 +1,4 @@
-"""Depth-weighted coverage gain and the novelty update (DESIGN.md, "Gain and novelty").
+"""Depth-weighted coverage gain and the novelty update (docs/renderer.md).
 
 The same `render` of a candidate view gives its gain (`coverage_gain`) and, once the view is chosen, the
 Gaussians it observes (`mark_observed`). `visibility` (each Gaussian's share of its footprint that reaches
@@ -21,7 +21,7 @@ from .splat import DEFAULT_MODE, S_MIN, Render, render
 
 
 def coverage_gain(r: Render, d_th) -> jax.Array:
-    """Coverage gain of a rendered view (PAPER.md, supplementary Eq. coverage-gain-weight).
+    """Coverage gain of a rendered view (the paper, supplementary Eq. coverage-gain-weight).
 
     ``G = sum_p [D(p) > 0] min(1, (D(p) / d_th)^2) I(p)`` with ``I = r.novelty``, ``D = r.depth`` (metres)
     and ``d_th = S / 2`` (metres, S = mean extent of the scene box). Pixels with no median depth do not

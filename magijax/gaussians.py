@@ -1,4 +1,4 @@
-"""Imagined Gaussians: proxy sampling, radii, opacity from occupancy (PAPER.md, "Imagined Gaussians").
+"""Imagined Gaussians: proxy sampling, radii, opacity from occupancy (the paper, "Imagined Gaussians").
 
 One isotropic Gaussian per proxy point. Its radius is half the distance to the nearest other proxy (the
 paper's rule), its opacity is the predicted occupancy where that exceeds 0.5 and 0 elsewhere (the authors'

@@ -1,5 +1,5 @@
-"""The imagined map: what the agent believes about the scene, as Imagined Gaussians (PAPER.md, "Imagined
-Gaussians"; DESIGN.md pipeline map -> occupancy -> Gaussians).
+"""The imagined map: what the agent believes about the scene, as Imagined Gaussians (the paper, "Imagined
+Gaussians"; the pipeline map -> occupancy -> Gaussians).
 
 Two pure functions, both inside the episode's compiled programs:
 

@@ -1,6 +1,6 @@
 """Surface coverage of the true mesh, AUC, and MP3D-style completeness.
 
-Coverage follows the Macarons code (PAPER.md): ``n`` area-weighted samples of the true surface inside the
+Coverage follows the Macarons code (the paper): ``n`` area-weighted samples of the true surface inside the
 scene box; a sample is covered once any reconstructed (back-projected depth) point lies within ``epsilon``
 of it. The default ``epsilon = COVERAGE_EPS_FRACTION x S``: Macarons uses 0.1 scene unit on scenes whose
 mean box extent is about 7.3 units (its colosseum settings), i.e. 0.0136 S; the same fraction keeps the

@@ -1,12 +1,12 @@
 """Long-horizon beam search over the coverage gain of Imagined Gaussians, as one compiled program.
 
-MAGICIAN's planner (PAPER.md, "Long-term planning") loops in Python over beams and candidates and renders
+MAGICIAN's planner (the paper, "Long-term planning") loops in Python over beams and candidates and renders
 each view on its own. Here the whole search is one `jax.jit` program: `lax.scan` over the horizon,
 `vmap` over beams x actions, per-beam novelty arrays in the scan carry, an exact lexicographic top-k over
 all candidates, and back-pointers instead of copied paths. No Python loop over beams, actions or steps and
 no host callback runs inside it.
 
-Semantics (DESIGN.md, "Beam search semantics"). A beam is (pose, novelty ``[N]``, value). At the start one
+Semantics (docs/planner.md). A beam is (pose, novelty ``[N]``, value). At the start one
 beam is live (the current pose and novelty, value 0); the other ``n_beams - 1`` slots hold value -inf. At each
 of ``horizon`` steps every beam b is expanded by every action a: successor pose, validity (`legal_moves`:
 inside the camera box, legal, not brought within ``safety_radius`` of an imagined-occupied Gaussian),

@@ -32,7 +32,7 @@ pose grid with cells of about ``S / 4`` (outdoor) or ``S / 10`` (indoor); 5 seed
 cells clear of geometry. "Indoor" is detected when the mesh seen from outside its bounds shows mostly back
 faces (normals pointing into rooms, see `detect_kind`).
 
-The drone pose grid has elevations {-60, -30, 0, 30, 60} deg and 10 azimuth steps of 36 deg (PAPER.md); its
+The drone pose grid has elevations {-60, -30, 0, 30, 60} deg and 10 azimuth steps of 36 deg (the paper); its
 constants and the derived grid shape belong to the action space (`actions.ELEVATIONS_DEG`, `actions.N_AZIMUTH`,
 `actions.grid_shape`).
 """
@@ -52,7 +52,7 @@ from .actions import ELEVATIONS_DEG, N_AZIMUTH, grid_shape, scene_action_space
 
 BUNDLED_DIR = Path(__file__).parent / "data" / "scenes"
 MESH_SUFFIXES = (".ply", ".obj", ".glb", ".gltf", ".off", ".stl")
-# The benchmark splits (DESIGN.md, "Scene splits"). dev: tune, train and diagnose here (the occupancy model also
+# The benchmark splits (docs/foundation.md, "Splits"). dev: tune, train and diagnose here (the occupancy model also
 # trains on other dev meshes, `occupancy.data.TRAIN_SCENES`). test: the benchmark meshes of ../shared/scenes
 # nothing is tuned or trained on (load them with --scenes-dir); report on them once settings are chosen.
 SPLITS = {
@@ -116,7 +116,7 @@ class Scene:
 
     @property
     def scale(self) -> float:
-        """S: mean extent of the scene box (PAPER.md); d_th = S / 2."""
+        """S: mean extent of the scene box (the paper); d_th = S / 2."""
         return float(np.mean(self.scene_box[1] - self.scene_box[0]))
 
     def pose_c2w(self, index) -> np.ndarray:

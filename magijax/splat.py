@@ -1,4 +1,4 @@
-"""Tile-less, vectorised splatting of Imagined Gaussians (DESIGN.md, "Rendering semantics").
+"""Tile-less, vectorised splatting of Imagined Gaussians (docs/renderer.md, "Exact semantics").
 
 For Gaussian i with camera-frame centre (x_i, y_i, z_i), ``z_i > near``: screen centre (u_i, v_i), screen
 radius ``s_i = max(fx r_i / z_i, S_MIN)``. At pixel centre p::

@@ -2,7 +2,7 @@
 
 The labels the occupancy model is trained on (`occupancy.data`) and the ``oracle`` backend's answers
 (`occupancy.backends.oracle_params`): *occupied = inside the solid OR within a shell of* ``SHELL_FRACTION x S``
-*of the true surface*. Meshes are open (one-sided walls, open bottoms), so "inside" is PAPER.md's rule: x is
+*of the true surface*. Meshes are open (one-sided walls, open bottoms), so "inside" is the paper's rule: x is
 behind all six axis-aligned depth maps, i.e. the rays from x along +-X, +-Y, +-Z all hit the mesh
 (`scene.axis_hits`); for indoor scenes (rooms whose normals face inwards) x is inside the solid unless all six
 rays hit front faces (then it is in a room). The distance to the surface is the distance to 0.2-shell-spaced

@@ -102,8 +102,8 @@ def test_presets_parameter_counts():
     small = M.count_params(M.abstract_model(M.SMALL)[1])
     paper = M.count_params(M.abstract_model(M.PAPER)[1])
     assert 100_000 < small < 500_000
-    assert 2.1e6 < paper < 2.5e6  # PAPER.md: about 2.26 M
-    assert M.PAPER.head_in == 1856 + 3 + 4  # PAPER.md's 1856, 3 valid-neighbour shares, 4 evidence features
+    assert 2.1e6 < paper < 2.5e6  # the paper: about 2.26 M
+    assert M.PAPER.head_in == 1856 + 3 + 4  # the paper's 1856, 3 valid-neighbour shares, 4 evidence features
     assert M.preset("small") is M.SMALL
     with pytest.raises(ValueError, match="unknown occupancy preset"):
         M.preset("huge")

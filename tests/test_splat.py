@@ -18,7 +18,7 @@ C2W = np.asarray(look_at(jnp.asarray(EYE, jnp.float32), jnp.zeros(3, jnp.float32
 
 
 def reference(g, cam, c2w, near=NEAR, s_min=S_MIN, cut=None):
-    """float64 DESIGN.md semantics. Returns novelty, alpha, depth [H, W] and, per pixel, how close the
+    """float64 rendering semantics (docs/renderer.md). Returns novelty, alpha, depth [H, W] and, per pixel, how close the
     transmittance came to 0.5 at any Gaussian (small = the median depth is ambiguous).
 
     ``cut``: optional {i: bool [H, W]} of the cells where Gaussian i is not below 1/255, to freeze the

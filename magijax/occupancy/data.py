@@ -14,7 +14,7 @@ An example is one simulated map state and labelled queries:
    *of the true surface*:
    - procedural shapes are unions of boxes, cylinders and spheres with exact signed distances:
      occupied iff ``min_i sdf_i(x) <= shell``;
-   - bundled meshes are open (one-sided walls, open bottoms), so "inside" is PAPER.md's rule: x is behind
+   - bundled meshes are open (one-sided walls, open bottoms), so "inside" is the paper's rule: x is behind
      all six axis-aligned depth maps, i.e. the rays from x along +-X, +-Y, +-Z all hit the mesh; for indoor
      scenes (rooms whose normals face inwards) x is inside the solid unless all six rays hit front faces
      (then it is in a room). The distance to the surface is the distance to 0.2-shell-spaced area-weighted

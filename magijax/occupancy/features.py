@@ -6,7 +6,7 @@ to build the constant harmonics matrix (and by the tests as the direct evaluatio
 
 Frame (what "inputs normalised to a local frame" means here). Every coordinate the network sees is in the
 *scene-box frame*: ``x_n = (x - c) / r`` with ``c`` the scene-box centre and ``r = S / 2`` (S = mean extent of
-the scene box, PAPER.md's scene scale), world axes kept (Z up). We keep the world axes rather than
+the scene box, the paper's scene scale), world axes kept (Z up). We keep the world axes rather than
 MACARONS' camera frame because our cameras never roll: the camera frame differs from the world only by
 yaw and pitch, pitching would throw away the gravity prior (floors, roofs), and yaw equivariance is
 learned instead from random yaw rotations in training (train.py). The isotropic scale keeps shapes

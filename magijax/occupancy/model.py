@@ -1,4 +1,4 @@
-"""The occupancy network: a Flax (NNX) multi-scale point transformer after MACARONS' SconeOcc (PAPER.md).
+"""The occupancy network: a Flax (NNX) multi-scale point transformer after MACARONS' SconeOcc (the paper).
 
 ``P(x occupied | S_t, C_t)`` for query points x, from the reconstructed surface cloud ``S_t`` (a fixed-capacity
 buffer with a validity mask) and the camera history ``C_t``. Structure (dimensions from `OccupancyConfig`):
@@ -12,12 +12,12 @@ buffer with a validity mask) and the camera history ``C_t``. Structure (dimensio
 - query embedding MLP of the query position;
 - view-state harmonics (64 numbers, `features.view_harmonics`);
 - head MLP on the concatenation -> one logit; the probability is its sigmoid (SconeOcc ends with a GELU and
-  no sigmoid; we want a probability). Besides PAPER.md's inputs the head sees the share of valid
+  no sigmoid; we want a probability). Besides the paper's inputs the head sees the share of valid
   neighbours at each scale (3 numbers), so "no surface nearby yet" is not confused with "surface far",
   and (``evidence_features``) the query's carving evidence, ``log(1 + n_free)``, ``log(1 + n_surface)`` and
   their two indicators (4 numbers; `mapping.update_map`'s counts, zeros = never observed). Without them the
   model must re-derive from points and camera directions what the map already knows (that a ray passed
-  through the query); with PAPER.md's inputs only it barely beat carving on held-out scenes
+  through the query); with the paper's inputs only it barely beat carving on held-out scenes
   (docs/occupancy.md). Training drops the evidence of 30 % of the queries, so the model also predicts from
   geometry alone (used by the online step and for points that are not proxies).
 
@@ -117,8 +117,8 @@ class OccupancyConfig:
                 + F.N_HARMONICS + (N_EVIDENCE if self.evidence_features else 0))
 
 
-# PAPER.md's SconeOcc sizes (2048 global points, 128-wide tokens, 2 blocks, 4 heads x 32, 512/256 features,
-# query MLP 128-256-512, head 512-256), with ds = int(sqrt(N / 128)) for N ~ 16k points. PAPER.md does not
+# The paper's SconeOcc sizes (2048 global points, 128-wide tokens, 2 blocks, 4 heads x 32, 512/256 features,
+# query MLP 128-256-512, head 512-256), with ds = int(sqrt(N / 128)) for N ~ 16k points. The paper does not
 # give the local transformers' FFN width: 128 lands on its quoted 2.26 M parameters (2.26 M here).
 PAPER = OccupancyConfig(name="paper", global_points=2048, global_dim=128, global_blocks=2, global_heads=4,
                         global_qk=32, global_ffn=256, global_out=512, local_k=16, local_scales=3, downsample=11,
