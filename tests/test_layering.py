@@ -39,7 +39,7 @@ def imports() -> dict[str, set[tuple[str, str]]]:
 def test_no_cycles_and_the_layering_holds():
     graph = {m: {t for t, _ in deps if t != m} for m, deps in imports().items()}
     graph = {m: {t for t in deps if t in graph} for m, deps in graph.items()}
-    graph.pop("magijax", None)  # the package's lazy re-exports import nothing at import time
+    graph.pop("magijax", None)  # the package only re-exports: it imports every module, which import none of it
     state = {}
 
     def visit(m, stack):
@@ -61,3 +61,15 @@ def test_no_cycles_and_the_layering_holds():
 def test_no_private_names_cross_modules():
     bad = [(m, t, n) for m, deps in imports().items() for t, n in deps if n.startswith("_") and t != m]
     assert not bad, bad
+
+
+def test_the_public_api_is_the_documented_names():
+    import importlib
+
+    importlib.import_module("magijax.explore")  # a submodule import must not replace the function of its name
+    import magijax
+
+    assert callable(magijax.explore) and magijax.explore.__module__ == "magijax.explore"
+    assert set(magijax.__all__) >= {"Camera", "Gaussians", "render", "coverage_gain", "mark_observed", "beam_search",
+                                    "load_scene", "capture_depth", "explore", "drone_grid"}
+    assert all(hasattr(magijax, name) for name in magijax.__all__)
