@@ -21,8 +21,7 @@ import os
 import typing
 from pathlib import Path
 
-from .gaussians import OCCUPIED
-from .imagine import AUTHORS
+from .imagine import AUTHORS, check_rules
 from .occupancy.backends import BACKENDS
 from .splat import MODES
 
@@ -94,23 +93,18 @@ class ExploreConfig:
             if choices is not None and v not in choices:
                 raise ValueError(f"{f.name} must be one of {', '.join(map(str, choices))}, got {v!r}")
         for name in ("plan_height", "plan_width", "sensor_height", "sensor_width", "n_proxies",
-                     "surface_capacity", "points_per_view", "n_samples", "n_beams", "horizon", "replan_every",
-                     "online_samples"):
+                     "surface_capacity", "points_per_view", "n_samples", "n_beams", "horizon", "replan_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.occupancy_budget is not None and self.occupancy_budget < 1:
-            raise ValueError(f"occupancy_budget must be >= 1 or None (all), got {self.occupancy_budget}")
         if self.replan_every > self.horizon:
             raise ValueError(f"replan_every (N_f = {self.replan_every}) must not exceed horizon "
                              f"(N_d = {self.horizon})")
-        for name in ("tolerance_radii", "safety_radii", "online_lr"):
+        for name in ("tolerance_radii", "safety_radii"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {getattr(self, name)}")
         if not 0.0 < self.fov_y_deg < 180.0:
             raise ValueError(f"fov_y_deg must lie in (0, 180), got {self.fov_y_deg}")
-        if not 0.0 <= self.fog <= OCCUPIED:
-            raise ValueError(f"fog must lie in [0, {OCCUPIED}] (above it the fog would be an obstacle), "
-                             f"got {self.fog}")
+        check_rules(self.fog, self.occupancy_budget, self.online_lr, self.online_samples)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -30,6 +30,7 @@ and frontier before choosing their move.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
 import jax
@@ -71,16 +72,22 @@ class ImagineConfig:
     mark_sensor_depth: bool = True
 
     def __post_init__(self):
-        if not 0.0 <= float(self.fog) <= OCCUPIED:
-            raise ValueError(f"fog must lie in [0, {OCCUPIED}] (above it the fog would be an obstacle), "
-                             f"got {self.fog}")
-        if self.budget is not None and int(self.budget) < 1:
-            raise ValueError(f"occupancy budget must be >= 1 or None, got {self.budget}")
-        if float(self.online_lr) < 0 or int(self.online_samples) < 1:
-            raise ValueError(f"need online_lr >= 0 and online_samples >= 1, got {self.online_lr}, "
-                             f"{self.online_samples}")
+        check_rules(self.fog, self.budget, self.online_lr, self.online_samples)
         if self.online_lr > 0 and getattr(self.backend, "name", None) != "learned":
             raise ValueError("online training (online_lr > 0) needs the learned occupancy backend")
+
+
+def check_rules(fog, budget, online_lr, online_samples) -> None:
+    """The ranges of the imagined map's numeric rules (`ImagineConfig`; `config.ExploreConfig` checks its
+    fields with this too): ValueError naming the setting."""
+    if not 0.0 <= float(fog) <= OCCUPIED:
+        raise ValueError(f"fog must lie in [0, {OCCUPIED}] (above it the fog would be an obstacle), got {fog}")
+    if budget is not None and int(budget) < 1:
+        raise ValueError(f"occupancy_budget must be >= 1 or None (all), got {budget}")
+    if not (math.isfinite(float(online_lr)) and online_lr >= 0):
+        raise ValueError(f"online_lr must be a finite number >= 0, got {online_lr}")
+    if int(online_samples) < 1:
+        raise ValueError(f"online_samples must be >= 1, got {online_samples}")
 
 
 # The paper's own map and novelty rules (authors' code): what `ImagineConfig` turns off to match them.

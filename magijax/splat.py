@@ -60,7 +60,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .camera import NEAR, Camera  # noqa: F401  (NEAR: Gaussians with z <= NEAR are dropped)
+from .camera import NEAR, Camera  # NEAR: Gaussians with z <= NEAR are dropped
 
 S_MIN = 0.3        # px; lower clamp on the screen radius (DESIGN allows at most 0.3 px for exact)
 ALPHA_MAX = 0.99   # per-Gaussian alpha clip
