@@ -3,6 +3,8 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from magijax.camera import Camera, look_at, project, world_to_camera
 from magijax.gain import coverage_gain, gain_contribution, gain_weights, mark_observed, visibility
@@ -168,3 +170,26 @@ def test_visibility_against_brute_force():
         g2 = g2.replace(opacity=jnp.asarray(op, jnp.float32))
         vis = np.asarray(visibility(g2, cam, c2w, mode="exact"))
         np.testing.assert_allclose(vis, _brute_visibility(m2, r2, op, cam, c2w), atol=0.04)
+
+
+_MARK = jax.jit(lambda g, c2w, depth, tol: mark_observed(g, CAM, c2w, depth, tol))
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), tolerance=st.floats(0.0, 3.0), hit_share=st.floats(0.0, 1.0))
+def test_mark_observed_only_clears_novelty(seed, tolerance, hit_share):
+    """Property: for random Gaussians, poses and depth maps, `mark_observed` sets some novelties to 0 and
+    leaves every other one exactly as it was (it never raises novelty or changes it otherwise), and a
+    larger tolerance never marks fewer Gaussians."""
+    rng = np.random.default_rng(seed)
+    n = 96
+    g = Gaussians(means=jnp.asarray(rng.uniform(-6, 6, (n, 3)), jnp.float32), radii=jnp.full((n,), 0.3),
+                  opacity=jnp.full((n,), 0.7), novelty=jnp.asarray(rng.uniform(0, 1, n), jnp.float32))
+    pos = rng.uniform(-8, 8, 3)
+    c2w = look_at(jnp.asarray(pos, jnp.float32), jnp.asarray(pos + rng.normal(size=3) + 1e-3, jnp.float32))
+    depth = rng.uniform(0.0, 12.0, (CAM.height, CAM.width)) * (rng.uniform(size=(CAM.height, CAM.width)) < hit_share)
+    depth = jnp.asarray(depth, jnp.float32)
+    nov, before = np.asarray(_MARK(g, c2w, depth, jnp.float32(tolerance))), np.asarray(g.novelty)
+    assert np.all((nov == before) | (nov == 0.0))
+    more = np.asarray(_MARK(g, c2w, depth, jnp.float32(tolerance + 1.0)))
+    assert np.all(more[nov == 0.0] == 0.0)

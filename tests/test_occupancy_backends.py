@@ -7,6 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import trimesh
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from conftest import square_mesh
 from magijax.camera import Camera, c2w_from_angles
@@ -180,3 +182,17 @@ def test_learned_query_does_not_depend_on_the_last_bit_of_the_frame(plane_view):
     query = jax.jit(dataclasses.replace(learned, chunk=64).query)
     np.testing.assert_allclose(np.asarray(query(params, nudged, proxies)), np.asarray(query(params, state, proxies)),
                                atol=1e-4)
+
+
+@settings(max_examples=40, deadline=None)
+@given(counts=st.lists(st.tuples(st.integers(0, 5), st.integers(0, 5)), min_size=1, max_size=30),
+       rule=st.sampled_from(("surface_wins", "free_wins")))
+def test_carving_classes_partition_the_proxies(counts, rule):
+    """Property: free, surface and unknown are exclusive and exhaustive for any counts; unknown is exactly
+    "no evidence"; the carving occupancy is 0 / 1 / 0.5 on them."""
+    n_free, n_surface = (np.array(c, np.int32) for c in zip(*counts))
+    f, s, u = (np.asarray(x) for x in carving_evidence(n_free, n_surface, rule))
+    np.testing.assert_array_equal(f.astype(int) + s.astype(int) + u.astype(int), 1)
+    np.testing.assert_array_equal(u, (n_free == 0) & (n_surface == 0))
+    p = np.asarray(carving_probability(n_free, n_surface, rule))
+    np.testing.assert_array_equal(p, np.where(s, 1.0, np.where(f, 0.0, 0.5)))

@@ -3,6 +3,7 @@
 import functools
 import itertools
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -300,11 +301,11 @@ def test_masked_settings_match_separate_compiles():
 def test_plan_step_is_deterministic_and_compiles_once():
     config = PlannerConfig(cam=CAM, space=SPACE, d_th=D_TH, tolerance=TOL, safety_radius=SAFETY,
                            max_beams=5, max_horizon=4, render_options=tuple(RENDER.items()))
-    step = jax.jit(make_plan_step(config))
+    step = jax.jit(chex.assert_max_traces(make_plan_step(config), n=1))  # a second trace raises
     s1 = PlanState.create(config, G, SPACE.state(START), n_beams=3, horizon=2)
     a = step(s1)
     b = step(s1)
-    jax.tree_util.tree_map(np.testing.assert_array_equal, a, b)
+    chex.assert_trees_all_equal(a, b)
     # another pose, novelty, N_b and N_d: the same executable
     nov = np.ones(G.novelty.shape[0], np.float32)
     nov[::2] = 0.0
@@ -316,7 +317,7 @@ def test_plan_step_is_deterministic_and_compiles_once():
     check_consistent(c)
     # and it is the beam search: same plan as the public function with those settings
     ref = search(n_beams=3, horizon=2, max_beams=5, max_horizon=4)
-    jax.tree_util.tree_map(np.testing.assert_array_equal, a, ref)
+    chex.assert_trees_all_equal(a, ref)
     # repeated public calls with new values but the same static settings do not recompile
     before = _search_jit._cache_size()
     search(g=G.replace(novelty=jnp.asarray(nov)), start=(0, 1, 1, 3, 5), n_beams=3, horizon=2, max_beams=5,
