@@ -128,14 +128,22 @@ class DroneGrid(ActionSpace):
 
     Attributes:
       box_min, box_max: ``[3]`` corners of the camera box, metres.
-      shape: static (nx, ny, nz) cells per axis.
+      cells: ``[3]`` int32 (nx, ny, nz) cells per axis, a run-time value: scenes with other grids share one
+        compiled program.
+      centres: ``[3, max(max_cells)]`` float32 cell-centre coordinates per axis (entries past ``cells``
+        unused), tabulated on the host by `drone_grid`, so a position is the same bits in and out of ``jit``
+        (XLA contracts ``a + b * c`` into a fused multiply-add inside a program, which moved positions by an
+        ulp against the host's).
+      max_cells: static upper bound of ``cells`` per axis (the size of the compiled position tables).
       elevations_deg: static elevation steps, degrees (ascending).
       n_azimuth: static number of azimuth steps over 360 deg.
     """
 
     box_min: jax.Array
     box_max: jax.Array
-    shape: tuple[int, int, int] = struct.field(pytree_node=False, default=(1, 1, 1))
+    cells: jax.Array
+    centres: jax.Array
+    max_cells: tuple[int, int, int] = struct.field(pytree_node=False, default=(MAX_CELLS_PER_AXIS,) * 3)
     elevations_deg: tuple[float, ...] = struct.field(pytree_node=False, default=ELEVATIONS_DEG)
     n_azimuth: int = struct.field(pytree_node=False, default=N_AZIMUTH)
 
@@ -143,14 +151,20 @@ class DroneGrid(ActionSpace):
     action_names = DRONE_ACTIONS
 
     @property
-    def limits(self) -> tuple[int, int, int, int, int]:
-        """Exclusive upper bound of each pose index."""
-        return (*self.shape, len(self.elevations_deg), self.n_azimuth)
+    def shape(self) -> tuple[int, int, int]:
+        """(nx, ny, nz) cells per axis (concrete ``cells`` only)."""
+        return tuple(int(n) for n in np.asarray(self.cells))
+
+    @property
+    def limits(self) -> jax.Array:
+        """``[5]`` int32 exclusive upper bound of each pose index."""
+        return jnp.concatenate([jnp.asarray(self.cells, jnp.int32),
+                                jnp.asarray([len(self.elevations_deg), self.n_azimuth], jnp.int32)])
 
     @property
     def cell_size(self) -> jax.Array:
         """``[3]`` cell size in metres."""
-        return (self.box_max - self.box_min) / jnp.asarray(self.shape, jnp.float32)
+        return (self.box_max - self.box_min) / jnp.asarray(self.cells, jnp.float32)
 
     def state(self, index: Sequence[int]) -> DronePose:
         """Pose from grid indices ``(ix, iy, iz, i_elev, i_azim)``; a concrete index outside the grid raises
@@ -170,22 +184,19 @@ class DroneGrid(ActionSpace):
         """Successor of one pose ``[5]`` under ``action`` (scalar int) and whether the move is legal
         (inside the grid; elevation does not wrap, azimuth does)."""
         raw = state.index + jnp.asarray(_DRONE_DELTAS)[action]
-        lim = jnp.asarray(self.limits, jnp.int32)
+        lim = self.limits
         ok = jnp.all((raw[:4] >= 0) & (raw[:4] < lim[:4]))
         wrapped = raw.at[4].set(jnp.mod(raw[4], self.n_azimuth))
         return DronePose(index=jnp.where(ok, wrapped, state.index)), ok
 
     def contains(self, state: DronePose) -> jax.Array:
         """``[...]`` bool: every index inside the grid."""
-        lim = jnp.asarray(self.limits, jnp.int32)
-        return jnp.all((state.index >= 0) & (state.index < lim), axis=-1)
+        return jnp.all((state.index >= 0) & (state.index < self.limits), axis=-1)
 
     def position(self, state: DronePose) -> jax.Array:
         """``[..., 3]`` cell-centre position, metres."""
-        # per-axis lookup of the cell centres, so a position never depends on how XLA fuses the arithmetic
-        centres = [self.box_min[k] + (jnp.arange(n, dtype=jnp.float32) + 0.5) * self.cell_size[k]
-                   for k, n in enumerate(self.shape)]
-        return jnp.stack([centres[k][state.index[..., k]] for k in range(3)], axis=-1)
+        # a lookup in the host's table, so a position never depends on how XLA fuses arithmetic
+        return jnp.stack([self.centres[k][state.index[..., k]] for k in range(3)], axis=-1)
 
     def angles(self, state: DronePose) -> tuple[jax.Array, jax.Array]:
         """(elevation_deg, azimuth_deg) ``[...]``."""
@@ -209,13 +220,15 @@ def _box(box_min, box_max) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
-def drone_grid(box_min, box_max, shape: Sequence[int] | None = None, scale: float | None = None) -> DroneGrid:
+def drone_grid(box_min, box_max, shape: Sequence[int] | None = None, scale: float | None = None,
+               max_cells: Sequence[int] | None = None) -> DroneGrid:
     """The Macarons-style drone space over the camera box ``[box_min, box_max]`` (``[3]`` each, metres).
 
     ``shape`` = (nx, ny, nz) cells per axis, as in a scene's settings (`Scene.grid_shape`). Without it the
     grid is derived from the scene scale S (``scale``; default: the mean extent of the camera box): cells of
     about S / 4, at most 16 per axis (`grid_shape`, kind "outdoor"), as `scene.derive_settings` does for
-    outdoor scenes.
+    outdoor scenes. ``max_cells``: the static bound of the compiled program (default: `MAX_CELLS_PER_AXIS` per
+    axis, or the shape where it is larger), so every grid up to it shares one program.
     """
     lo, hi = _box(box_min, box_max)
     if shape is None:
@@ -226,7 +239,17 @@ def drone_grid(box_min, box_max, shape: Sequence[int] | None = None, scale: floa
     shape = tuple(int(n) for n in shape)
     if len(shape) != 3 or any(n < 1 for n in shape):
         raise ValueError(f"drone grid shape must be 3 positive integers, got {shape}")
-    return DroneGrid(box_min=jnp.asarray(lo, jnp.float32), box_max=jnp.asarray(hi, jnp.float32), shape=shape)
+    if max_cells is None:
+        max_cells = tuple(max(n, MAX_CELLS_PER_AXIS) for n in shape)
+    max_cells = tuple(int(n) for n in max_cells)
+    if len(max_cells) != 3 or any(m < n for m, n in zip(max_cells, shape)):
+        raise ValueError(f"max_cells {max_cells} must be 3 integers >= the grid shape {shape}")
+    lo32, hi32 = lo.astype(np.float32), hi.astype(np.float32)
+    cell = (hi32 - lo32) / np.asarray(shape, np.float32)
+    steps = np.arange(max(max_cells), dtype=np.float32) + np.float32(0.5)
+    centres = lo32[:, None] + steps[None, :] * cell[:, None]  # float32, one rounding per operation
+    return DroneGrid(box_min=jnp.asarray(lo32), box_max=jnp.asarray(hi32), cells=jnp.asarray(shape, jnp.int32),
+                     centres=jnp.asarray(centres), max_cells=max_cells)
 
 
 # ----------------------------------------------------------------------------------------- wheeled

@@ -27,7 +27,6 @@ second process). Host work is the sensor, the coverage metric and bookkeeping.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import time
 from pathlib import Path
 from typing import Any
@@ -50,11 +49,12 @@ from .planner import PlannerConfig, PlanState
 from .policies import (PLANNING_POLICIES, check_policy, frontier_action, make_plan_step, proxy_neighbours,
                        random_action)
 from .scene import Scene, load_scene
-from .sensor import DEFAULT_MAX_RANGE_FRACTION, backproject, capture_depth, segment_hits_mesh
+from .sensor import DEFAULT_MAX_RANGE_FRACTION, backproject_each, capture_depth, segment_hits_mesh
 
 REFUSED_MEMORY = 256  # refused moves remembered per episode (a ring)
 FLOWN_MEMORY = 256  # distinct flown moves remembered per episode (a ring)
 CAMERA_HISTORY = 1024  # camera slots of the map
+BATCH_AXIS = "batch"  # the mesh axis episodes are sharded over
 
 
 @dataclasses.dataclass
@@ -94,6 +94,7 @@ class Episode:
     preset: str = "cpu"
     rules: str = "default"
     checkpoint: dict | None = None
+    batch: int = 1
     points: np.ndarray = dataclasses.field(repr=False, default=None)
 
     def metrics(self) -> dict:
@@ -103,7 +104,7 @@ class Episode:
                 "coverage": self.coverage.tolist(), "c2w": self.c2w.tolist(), "actions": self.actions.tolist(),
                 "gains": self.gains.tolist(), "refusals": self.refusals, "refused": self.refused.tolist(),
                 "wall_s": self.wall_s, "compile_s": self.compile_s, "plan_s": self.plan_s.tolist(),
-                "step_s": self.step_s.tolist(), "preset": self.preset, "rules": self.rules,
+                "step_s": self.step_s.tolist(), "batch": self.batch, "preset": self.preset, "rules": self.rules,
                 "config": self.config, "checkpoint": self.checkpoint}
 
 
@@ -112,34 +113,52 @@ class Episode:
 
 @struct.dataclass
 class Agent:
-    """On-device state of the agent: its Imagined Gaussians, the rest of its imagined map and its pose."""
+    """On-device state of one episode's agent: its Imagined Gaussians, the rest of its imagined map, its pose,
+    the simulator's move memories, the planned moves still to execute, and its random key."""
 
     gaussians: Gaussians
     belief: imagine.Belief
     pose: Any
+    key: jax.Array        # PRNG key, split once per decision
     target: jax.Array     # frontier policy: index of the proxy it heads for (-1 = none)
     abandoned: jax.Array  # frontier policy: [N] targets given up
+    refused: jax.Array    # [REFUSED_MEMORY, 2, 3] moves the simulator refused (a ring; NaN rows empty)
+    n_refused: jax.Array
+    flown: jax.Array      # [FLOWN_MEMORY, 2, 3] distinct moves flown (a ring; NaN rows empty)
+    n_flown: jax.Array
+    queue: jax.Array      # [max_horizon] planned actions; queue[queue_pos:queue_len] still to execute
+    queue_gain: jax.Array  # [max_horizon] their imagined gains
+    queue_len: jax.Array
+    queue_pos: jax.Array
+    pending: Any          # the pose the last chosen move leads to (the simulator decides whether it is reached)
+    moving: jax.Array     # bool: a move is pending (the last decision chose one)
+    move: jax.Array       # [2, 3] its start and end positions
 
 
 @struct.dataclass
 class Task:
-    """Run-time (traced) settings of an episode's scene: one compiled program serves every scene of the same
-    sizes. Lengths in metres."""
+    """Run-time (traced) settings of an episode: one compiled program serves every scene and every
+    (N_b, N_d, N_f) of the same sizes. Lengths in metres."""
 
-    space: Any            # the scene's action space (its grid shape is static)
+    space: Any            # the scene's action space (its grid's cell counts are run-time too)
     d_th: jax.Array       # gain depth threshold, S / 2
     tolerance: jax.Array  # mark_observed / carving tolerance
     safety: jax.Array     # planner collision radius
     max_range: jax.Array  # sensor range for carving through pixels without depth
     neighbours: jax.Array  # [N, k] proxy neighbours (frontier; [N, 1] zeros otherwise)
+    n_beams: jax.Array    # N_b (greedy 1)
+    horizon: jax.Array    # N_d (greedy 1)
+    n_f: jax.Array        # N_f: planned moves executed before the next plan (greedy 1)
+    active: jax.Array     # False for the padding episodes of a batch (they compute nothing)
 
 
 @dataclasses.dataclass(frozen=True)
 class _Statics:
-    """What the compiled programs are specialised on (hashable): policy, planning camera, imagined-map
-    rules, static search sizes, renderer mode."""
+    """What the compiled step is specialised on (hashable): the decision kind ("plan" for magician and
+    greedy, "random", "frontier"), planning camera, imagined-map rules, static search sizes (the batch's
+    N_b / N_d maxima), renderer mode."""
 
-    policy: str
+    kind: str
     cam: Camera
     rules: imagine.ImagineConfig
     max_beams: int
@@ -147,44 +166,118 @@ class _Statics:
     mode: str | None
 
 
-@functools.partial(jax.jit, static_argnames=("cam", "rules", "mode"))
-def _observe(cam: Camera, rules: imagine.ImagineConfig, mode: str | None, agent: Agent, task: Task, c2w,
-             depth) -> Agent:
-    # static: only what the observation depends on, so every policy shares one compiled program
-    g, belief = imagine.observe(rules, agent.gaussians, agent.belief, cam, c2w, depth, task.tolerance,
-                                task.max_range, mode)
+def _settle(agent: Agent, bumped) -> Agent:
+    """The simulator's verdict on the pending move: reached (remembered as flown, when it translates and is
+    new) or refused (``bumped``: the agent stays, the move is remembered as impossible both ways and the
+    planned moves are dropped, so a beam-search policy replans at once)."""
+    p0, p1 = agent.move[0], agent.move[1]
+    reach = agent.moving & ~bumped
+    refuse = agent.moving & bumped
+    new_flight = reach & jnp.any(p0 != p1) & ~known_move(p0, p1, agent.flown)
+    # the agent has been along a flown move, so it can always come back, whatever the imagined map comes to
+    # predict there later (surfaces seen beside a narrow passage)
+    flown = jnp.where(new_flight, agent.flown.at[agent.n_flown % FLOWN_MEMORY].set(agent.move), agent.flown)
+    refused = jnp.where(refuse, agent.refused.at[agent.n_refused % REFUSED_MEMORY].set(agent.move), agent.refused)
+    pose = jax.tree_util.tree_map(lambda a, b: jnp.where(reach, a, b), agent.pending, agent.pose)
+    return agent.replace(pose=pose, flown=flown, n_flown=agent.n_flown + new_flight.astype(jnp.int32),
+                         refused=refused, n_refused=agent.n_refused + refuse.astype(jnp.int32),
+                         queue_pos=jnp.where(refuse, agent.queue_len, agent.queue_pos),
+                         moving=jnp.zeros((), bool))
+
+
+def observe_view(st: _Statics, agent: Agent, task: Task, c2w, depth) -> Agent:
+    """The imagined map takes the real view ``depth [H, W]`` (planning resolution) at ``c2w [4, 4]``."""
+    g, belief = imagine.observe(st.rules, agent.gaussians, agent.belief, st.cam, c2w, depth, task.tolerance,
+                                task.max_range, st.mode)
     return agent.replace(gaussians=g, belief=belief)
 
 
-@functools.partial(jax.jit, static_argnames="st")
-def _plan(st: _Statics, agent: Agent, task: Task, refused, flown, key):
+def plan(st: _Statics, agent: Agent, task: Task, key):
+    """The beam-search policies' planning step (`policies.make_plan_step`: refresh, then search) with the
+    episode's run-time N_b / N_d: (agent with the refreshed map, `planner.Plan`)."""
     config = PlannerConfig(cam=st.cam, space=task.space, d_th=task.d_th, tolerance=task.tolerance,
                            safety_radius=task.safety, max_beams=st.max_beams, max_horizon=st.max_horizon,
                            mode=st.mode)
-    state = PlanState.create(config, agent.gaussians, agent.pose, refused=refused, flown=flown)
-    state, belief, plan = make_plan_step(config, st.rules)(state, agent.belief, key)
-    return agent.replace(gaussians=state.gaussians, belief=belief), plan
+    state = PlanState.create(config, agent.gaussians, agent.pose, n_beams=task.n_beams, horizon=task.horizon,
+                             refused=agent.refused, flown=agent.flown)
+    state, belief, p = make_plan_step(config, st.rules)(state, agent.belief, key)
+    return agent.replace(gaussians=state.gaussians, belief=belief), p
 
 
-@functools.partial(jax.jit, static_argnames="st")
-def _act(st: _Statics, agent: Agent, task: Task, refused, flown, key):
-    k_occ, k_act = jax.random.split(key)
+def _decide(st: _Statics, agent: Agent, task: Task):
+    """The policy's next move: (agent, action or ``NO_ACTION``, its imagined gain). A beam-search policy plans
+    when no planned move is left and keeps the plan's first N_f moves; random / frontier decide every step."""
+    key, k_act = jax.random.split(agent.key)
+    agent = agent.replace(key=key)
+    if st.kind == "plan":
+        def replan(agent):
+            agent, p = plan(st, agent, task, k_act)
+            return agent.replace(queue=p.actions, queue_gain=p.gains, queue_pos=jnp.int32(0),
+                                 queue_len=jnp.minimum(p.n_steps, task.n_f).astype(jnp.int32))
+
+        agent = jax.lax.cond(agent.queue_pos >= agent.queue_len, replan, lambda a: a, agent)
+        left = agent.queue_pos < agent.queue_len
+        i = jnp.minimum(agent.queue_pos, agent.queue.shape[0] - 1)
+        action = jnp.where(left, agent.queue[i], NO_ACTION).astype(jnp.int32)
+        gain = jnp.where(left, agent.queue_gain[i], 0.0).astype(jnp.float32)
+        return agent.replace(queue_pos=agent.queue_pos + left.astype(jnp.int32)), action, gain
+    k_occ, k_act = jax.random.split(k_act)
     g, belief = imagine.refresh(st.rules, agent.gaussians, agent.belief, k_occ)
     agent = agent.replace(gaussians=g, belief=belief)
-    if st.policy == "random":
-        a = random_action(task.space, agent.pose, g, task.safety, k_act, refused=refused, flown=flown)
+    if st.kind == "random":
+        a = random_action(task.space, agent.pose, g, task.safety, k_act, refused=agent.refused, flown=agent.flown)
     else:
         m = belief.map
         a, target, abandoned = frontier_action(task.space, agent.pose, g, task.safety, g.means, m.n_free,
                                                m.n_surface, task.neighbours, agent.target, agent.abandoned,
-                                               k_act, refused=refused, flown=flown)
+                                               k_act, refused=agent.refused, flown=agent.flown)
         agent = agent.replace(target=target, abandoned=abandoned)
-    return agent, a
+    return agent, a, jnp.float32(0.0)
+
+
+def _episode_step(st: _Statics, decide, agent: Agent, task: Task, c2w, depth, bumped):
+    """One step of one episode on device: settle the pending move, take the view, decide (when ``decide``),
+    and propose the move. Returns (agent, (action, gain, legal, move [2, 3], c2w of the pending pose))."""
+
+    def run(agent):
+        agent = _settle(agent, bumped)
+        agent = observe_view(st, agent, task, c2w, depth)
+        agent, action, gain = jax.lax.cond(decide, lambda a: _decide(st, a, task),
+                                           lambda a: (a, jnp.int32(NO_ACTION), jnp.float32(0.0)), agent)
+        nxt, ok = task.space.step(agent.pose, jnp.maximum(action, 0))
+        moving = action != NO_ACTION
+        move = jnp.stack([task.space.position(agent.pose), task.space.position(nxt)])
+        agent = agent.replace(pending=nxt, moving=moving, move=move)
+        return agent, (action, gain, ok & moving, move, task.space.c2w(nxt))
+
+    def idle(agent):  # a padding episode
+        return agent, (jnp.int32(NO_ACTION), jnp.float32(0.0), jnp.zeros((), bool), agent.move,
+                       task.space.c2w(agent.pose))
+
+    return jax.lax.cond(task.active, run, idle, agent)
+
+
+def _batch_step(st: _Statics, mesh, decide, agents: Agent, tasks: Task, c2w, depth, bumped):
+    """One device call for the whole batch: the episodes of each device's shard one after another inside the
+    program (`lax.map`: bit-identical to one episode alone on a CPU, where a `vmap` over episodes is neither
+    exact nor faster; docs/notes/2026-12-16-batching-probe.md), the shards in parallel over the 'batch'
+    mesh axis (`jax.shard_map`)."""
+
+    def local(decide, agents, tasks, c2w, depth, bumped):
+        return jax.lax.map(lambda x: _episode_step(st, decide, *x), (agents, tasks, c2w, depth, bumped))
+
+    spec, rep = jax.sharding.PartitionSpec(BATCH_AXIS), jax.sharding.PartitionSpec()
+    return jax.shard_map(local, mesh=mesh, in_specs=(rep,) + (spec,) * 5, out_specs=spec, check_vma=False)(
+        decide, agents, tasks, c2w, depth, bumped)
+
+
+_step = jax.jit(_batch_step, static_argnames=("st", "mesh"), donate_argnames=("agents",))
+_start_c2w = jax.jit(jax.vmap(lambda task, agent: task.space.c2w(agent.pose)))
 
 
 def compiled_programs() -> dict:
     """The episode's compiled programs by name (for cache-size checks: one compile serves many episodes)."""
-    return {"observe": _observe, "plan": _plan, "act": _act}
+    return {"step": _step}
 
 
 # ------------------------------------------------------------------------------------------ host side
@@ -192,17 +285,40 @@ def compiled_programs() -> dict:
 
 @dataclasses.dataclass
 class _Setup:
+    """One episode before its first step."""
+
+    scene: Scene
+    policy: str
+    seed: int
+    start: int
+    cfg: ExploreConfig
+    preset: str
     checkpoint: dict | None
-    statics: _Statics
+    statics: _Statics     # with this episode's own N_b / N_d as the maxima
     task: Task
     agent: Agent
     cam_sensor: Camera
-    n_f: int
     margin: float
+    tracker: CoverageTracker
+
+    def group_key(self):
+        """Episodes with equal keys share one lockstep batch (one compiled step)."""
+        st = dataclasses.replace(self.statics, max_beams=0, max_horizon=0)
+        leaves, tree = jax.tree_util.tree_flatten((self.agent, self.task))
+        shapes = tuple((np.shape(x), np.result_type(x).str) for x in leaves)
+        return st, tree, shapes, self.cam_sensor
 
 
-def _setup(scene: Scene, cfg: ExploreConfig, policy: str, seed: int) -> _Setup:
+def _setup(scene: Scene, cfg: ExploreConfig, policy: str, seed: int, start: int | None = None,
+           preset: str = "cpu") -> _Setup:
     """Everything an episode needs before its first step: cameras, proxies, backend, initial agent."""
+    check_policy(policy)
+    seed = int(seed)
+    if not 0 <= seed < 2**31:
+        raise ValueError(f"seed must lie in [0, 2^31), got {seed}")
+    k_start = seed % len(scene.start_indices) if start is None else int(start)
+    if not 0 <= k_start < len(scene.start_indices):
+        raise ValueError(f"start must lie in [0, {len(scene.start_indices)}), got {start}")
     cam_plan = Camera.from_fov(cfg.plan_height, cfg.plan_width, cfg.fov_y_deg)
     cam_sensor = Camera.from_fov(cfg.sensor_height, cfg.sensor_width, cfg.fov_y_deg)
     proxies = sample_proxies(scene.scene_box[0], scene.scene_box[1], cfg.n_proxies, seed=seed)
@@ -215,79 +331,231 @@ def _setup(scene: Scene, cfg: ExploreConfig, policy: str, seed: int) -> _Setup:
                                   online_samples=cfg.online_samples, budget=cfg.occupancy_budget,
                                   trust_carving=cfg.trust_carving, fog=cfg.fog,
                                   fade_seen_through=cfg.fade_seen_through, mark_sensor_depth=cfg.mark_sensor_depth)
-    statics = _Statics(policy=policy, cam=cam_plan, rules=rules, max_beams=nb if planning else 1,
-                       max_horizon=nh if planning else 1, mode=cfg.mode)
+    statics = _Statics(kind="plan" if planning else policy, cam=cam_plan, rules=rules,
+                       max_beams=nb if planning else 1, max_horizon=nh if planning else 1, mode=cfg.mode)
     neighbours = proxy_neighbours(proxies) if policy == "frontier" else np.zeros((len(proxies), 1), np.int32)
-    task = Task(space=scene_action_space(scene), d_th=jnp.float32(scene.scale / 2.0),
-                tolerance=jnp.float32(cfg.tolerance_radii * unit), safety=jnp.float32(cfg.safety_radii * unit),
-                max_range=jnp.float32(DEFAULT_MAX_RANGE_FRACTION * scene.scale), neighbours=jnp.asarray(neighbours))
+    space = scene_action_space(scene)
+    task = Task(space=space, d_th=jnp.float32(scene.scale / 2.0), tolerance=jnp.float32(cfg.tolerance_radii * unit),
+                safety=jnp.float32(cfg.safety_radii * unit),
+                max_range=jnp.float32(DEFAULT_MAX_RANGE_FRACTION * scene.scale), neighbours=jnp.asarray(neighbours),
+                n_beams=jnp.int32(nb), horizon=jnp.int32(nh), n_f=jnp.int32(nf), active=jnp.ones((), bool))
     map0 = init_map(cfg.surface_capacity, CAMERA_HISTORY, cfg.n_proxies, scene.scene_box,
                     points_per_view=cfg.points_per_view, seed=seed)
+    pose = space.state(scene.start_indices[k_start])
     agent = Agent(gaussians=Gaussians.from_proxies(proxies, np.full(len(proxies), 0.5, np.float32), radii=radii),
-                  belief=imagine.init_belief(rules, map0, params), pose=None, target=jnp.int32(-1),
-                  abandoned=jnp.zeros(cfg.n_proxies, bool))
+                  belief=imagine.init_belief(rules, map0, params), pose=pose, key=jax.random.PRNGKey(seed),
+                  target=jnp.int32(-1), abandoned=jnp.zeros(cfg.n_proxies, bool),
+                  refused=jnp.asarray(empty_moves(REFUSED_MEMORY)), n_refused=jnp.int32(0),
+                  flown=jnp.asarray(empty_moves(FLOWN_MEMORY)), n_flown=jnp.int32(0),
+                  queue=jnp.zeros(nh if planning else 1, jnp.int32), queue_gain=jnp.zeros(nh if planning else 1),
+                  queue_len=jnp.int32(0), queue_pos=jnp.int32(0), pending=pose, moving=jnp.zeros((), bool),
+                  move=jnp.zeros((2, 3), jnp.float32))
     checkpoint = None
     if cfg.occupancy == "learned":
         path = default_checkpoint()
         checkpoint = {"path": str(path), "weights_sha256": read_checkpoint_info(path)["weights_sha256"]}
-    return _Setup(checkpoint=checkpoint, statics=statics, task=task, agent=agent, cam_sensor=cam_sensor, n_f=nf,
-                  margin=0.5 * scene.ground_clearance)
+    tracker = CoverageTracker.for_scene(scene, n=cfg.n_samples, seed=seed)
+    return _Setup(scene=scene, policy=policy, seed=seed, start=k_start, cfg=cfg, preset=preset,
+                  checkpoint=checkpoint, statics=statics, task=task, agent=agent, cam_sensor=cam_sensor,
+                  margin=0.5 * scene.ground_clearance, tracker=tracker)
 
 
-@dataclasses.dataclass
-class _Moves:
-    """The simulator's move memories: refused moves (never tried again) and flown moves (always allowed)."""
-
-    refused: np.ndarray = dataclasses.field(default_factory=lambda: empty_moves(REFUSED_MEMORY))
-    flown: np.ndarray = dataclasses.field(default_factory=lambda: empty_moves(FLOWN_MEMORY))
-    n_refused: int = 0
-    n_flown: int = 0
-
-    def refuse(self, p0, p1):
-        self.refused[self.n_refused % REFUSED_MEMORY] = (p0, p1)
-        self.n_refused += 1
-
-    def fly(self, p0, p1):
-        # the agent has been along it, so it can always come back, whatever the imagined map comes to
-        # predict there later (surfaces seen beside a narrow passage)
-        if np.any(p0 != p1) and not bool(known_move(p0, p1, jnp.asarray(self.flown))):
-            self.flown[self.n_flown % FLOWN_MEMORY] = (p0, p1)
-            self.n_flown += 1
+def _pad_queue(agent: Agent, t: int) -> Agent:
+    """The agent with its plan queue sized for a batch whose largest horizon is ``t``."""
+    n = t - agent.queue.shape[0]
+    return agent.replace(queue=jnp.pad(agent.queue, (0, n)), queue_gain=jnp.pad(agent.queue_gain, (0, n)))
 
 
-def _execute(scene: Scene, space, pose, action: int, margin: float, moves: _Moves):
-    """The simulator: the new pose and whether the move was refused (its segment meets the true mesh)."""
-    nxt, ok = space.step(pose, action)
-    p0, p1 = np.asarray(space.position(pose)), np.asarray(space.position(nxt))
-    if bool(ok) and not segment_hits_mesh(scene, p0, p1, margin):
-        moves.fly(p0, p1)
-        return nxt, False
-    moves.refuse(p0, p1)  # the agent bumped: it stays, remembers the move (both ways) as impossible
-    return pose, True
+def _stack(trees):
+    return jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *trees)
 
 
-def _decide(s: _Setup, agent: Agent, queue: list, moves: _Moves, key) -> tuple[Agent, int, float]:
-    """The policy's next move (action, its imagined gain). A beam-search policy plans when ``queue`` (its
-    planned moves still to execute, consumed here) is empty and queues the plan's first N_f moves."""
-    st, refused, flown = s.statics, jnp.asarray(moves.refused), jnp.asarray(moves.flown)
-    if st.policy in PLANNING_POLICIES:
-        if not queue:
-            agent, p = _plan(st, agent, s.task, refused, flown, key)
-            acts, gs = np.asarray(p.actions), np.asarray(p.gains)
-            queue.extend((int(acts[i]), float(gs[i])) for i in range(min(int(p.n_steps), s.n_f)))
-        action, gain = queue.pop(0) if queue else (NO_ACTION, 0.0)
-    else:
-        agent, a = _act(st, agent, s.task, refused, flown, key)
-        action, gain = int(a), 0.0
-    jax.block_until_ready(agent)
-    return agent, action, gain
+def batch_mesh(devices=None) -> jax.sharding.Mesh:
+    """A one-axis ('batch') mesh over ``devices`` (default: every local device)."""
+    devices = jax.local_devices() if devices is None else list(devices)
+    if not devices:
+        raise ValueError("batch_mesh needs at least one device")
+    return jax.sharding.Mesh(np.array(devices), (BATCH_AXIS,))
+
+
+def padded_size(b: int, n_devices: int) -> int:
+    """Episodes a batch of ``b`` runs as: a multiple of the device count, at least two per device (a
+    one-trip loop lets XLA inline the episode step and compile it differently, changing last bits)."""
+    return n_devices * max(2, -(-b // n_devices))
+
+
+class _Record:
+    """What one episode did, filled step by step on the host."""
+
+    def __init__(self, steps: int, keep_frames: bool):
+        self.coverage = np.zeros(steps + 1)
+        self.c2w = np.zeros((steps + 1, 4, 4), np.float32)
+        self.actions = np.full(steps, NO_ACTION, np.int64)
+        self.gains = np.zeros(steps, np.float32)
+        self.refused = np.zeros(steps, bool)
+        self.step_s, self.plan_s = np.zeros(steps + 1), np.zeros(steps + 1)
+        self.points: list[np.ndarray] = []
+        self.frames: list | None = [] if keep_frames else None
+
+
+def _run_group(setups: list[_Setup], steps: int, mesh, keep_frames: bool, bar) -> list[Episode]:
+    """Episodes of one group (equal `_Setup.group_key`) in lockstep; one device call per step."""
+    t_wall = time.perf_counter()
+    b = len(setups)
+    st = dataclasses.replace(setups[0].statics, max_beams=max(s.statics.max_beams for s in setups),
+                             max_horizon=max(s.statics.max_horizon for s in setups))
+    n_pad = padded_size(b, mesh.devices.size)
+    pads = [setups[0]] * (n_pad - b)
+    agents = _stack([_pad_queue(s.agent, st.max_horizon) for s in setups + pads])
+    tasks = _stack([s.task for s in setups] + [s.task.replace(active=jnp.zeros((), bool)) for s in pads])
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(BATCH_AXIS))
+    agents, tasks = jax.device_put((agents, tasks), sharding)
+    # the start poses' c2w, computed by the program that computes every later one
+    c2w = np.asarray(_start_c2w(tasks, agents))
+    bumped = np.zeros(n_pad, bool)
+    recs = [_Record(steps, keep_frames) for _ in setups]
+    scenes: dict[int, list[int]] = {}
+    for i, s in enumerate(setups):
+        scenes.setdefault(id(s.scene), []).append(i)
+    depth_p = np.zeros((n_pad, st.cam.height, st.cam.width), np.float32)
+
+    for t in range(steps + 1):
+        t0 = time.perf_counter()
+        for idx in scenes.values():  # the host side: one embree call per camera for all views of a scene
+            scene, cam_s = setups[idx[0]].scene, setups[idx[0]].cam_sensor
+            if keep_frames:
+                depth_s, rgb = capture_depth(scene, cam_s, c2w[idx], return_rgb=True)
+            else:
+                depth_s, rgb = capture_depth(scene, cam_s, c2w[idx]), None
+            depth_p[idx] = capture_depth(scene, st.cam, c2w[idx])
+            for k, (i, pts) in enumerate(zip(idx, backproject_each(cam_s, c2w[idx], depth_s))):
+                recs[i].c2w[t] = c2w[i]
+                recs[i].points.append(pts)
+                recs[i].coverage[t] = setups[i].tracker.update(pts)
+                if keep_frames:
+                    recs[i].frames.append((rgb[k], depth_s[k]))
+        t_dec = time.perf_counter()
+        agents, out = _step(st, mesh, jnp.asarray(t < steps), agents, tasks, jnp.asarray(c2w),
+                            jnp.asarray(depth_p), jnp.asarray(bumped))
+        action, gain, legal, move, c2w_next = (np.asarray(x) for x in out)
+        dt = time.perf_counter() - t_dec
+        if t == steps:
+            for r in recs:
+                r.step_s[t] = time.perf_counter() - t0
+            break
+        bumped = np.zeros(n_pad, bool)
+        for idx in scenes.values():  # the simulator: one ray cast for the moves of all episodes of a scene
+            s0 = setups[idx[0]]
+            idx = np.asarray(idx)
+            try_ = idx[legal[idx]]
+            bumped[idx] = action[idx] != NO_ACTION
+            if len(try_):
+                bumped[try_] = segment_hits_mesh(s0.scene, move[try_, 0], move[try_, 1], s0.margin)
+        c2w = np.where(bumped[:, None, None] | (action == NO_ACTION)[:, None, None], c2w, c2w_next)
+        for i, r in enumerate(recs):
+            r.actions[t], r.gains[t], r.refused[t], r.plan_s[t] = action[i], gain[i], bumped[i], dt
+            r.step_s[t] = time.perf_counter() - t0
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(coverage=f"{np.mean([r.coverage[t] for r in recs]):.3f}")
+    if bar is not None:
+        bar.update(1)
+    wall = time.perf_counter() - t_wall
+    eps = []
+    for s, r in zip(setups, recs):
+        ep = Episode(scene=s.scene.name, policy=s.policy, seed=s.seed, start=s.start, steps=steps,
+                     coverage=r.coverage, auc=auc_of(r.coverage), final_coverage=float(r.coverage[-1]), c2w=r.c2w,
+                     actions=r.actions, gains=r.gains, refused=r.refused, refusals=int(r.refused.sum()),
+                     step_s=r.step_s, plan_s=r.plan_s, wall_s=wall, compile_s=float(r.plan_s[0]),
+                     config=s.cfg.to_dict(), preset=s.preset, rules=rules_name(s.cfg), checkpoint=s.checkpoint,
+                     points=np.concatenate(r.points), batch=b)
+        if keep_frames:
+            ep.frames = r.frames
+        eps.append(ep)
+    return eps
+
+
+SPEC_KEYS = ("scene", "policy", "seed", "start", "preset", "rules", "config")
+
+
+def episode_config(spec: dict, preset: str = "cpu", rules: str | None = None,
+                   config: ExploreConfig | None = None) -> tuple[ExploreConfig, str]:
+    """(resolved config, preset label) of one episode spec (`explore_batch`): the spec's own ``preset`` /
+    ``rules`` / ``config`` where it gives them, else the batch's, then its `ExploreConfig` fields."""
+    if not isinstance(spec, dict):
+        raise ValueError(f"an episode spec must be a dict (scene=, policy=, seed=, ...), got {type(spec).__name__}")
+    fields = {k: v for k, v in spec.items() if k not in SPEC_KEYS}
+    config = spec.get("config", config)
+    preset = spec.get("preset", preset)
+    cfg = resolve(preset, spec.get("rules", rules), config, **fields)
+    return cfg, (preset if config is None else "custom")
+
+
+def explore_batch(specs: list[dict], steps: int = 100, preset: str = "cpu", *, rules: str | None = None,
+                  config: ExploreConfig | None = None, devices=None, progress: bool = False,
+                  keep_frames: bool = False) -> list[Episode]:
+    """Run many episodes in lockstep and return their `Episode` s, in the order of ``specs``.
+
+    Each spec is a dict: ``scene`` (a `Scene` or anything `load_scene` accepts; default castle_60m),
+    ``policy`` (default magician), ``seed`` (default 0), ``start`` (default ``seed % len(start poses)``),
+    optionally its own ``preset`` / ``rules`` / ``config``, and any `ExploreConfig` field (``n_beams``,
+    ``horizon``, ``replan_every``, ...) as in `explore`. Episode i equals ``explore(**specs[i], steps=,
+    preset=)`` (bit-identical coverage, poses, actions and gains on a CPU; tested), wall times aside.
+
+    Episodes that can share a compiled step (same decision kind: magician and greedy plan, random and
+    frontier each their own; same sizes, rules, renderer mode and space kind) form one batch; one batch
+    may mix scenes, starts, seeds and (N_b, N_d, N_f), which are run-time values. Each step of a batch is
+    one device call (map update, imagined-map refresh and beam search, for every episode), compiled once
+    per batch shape (the batch's N_b / N_d maxima, the padded size); the episodes' host work of a step is
+    batched too (one embree call per camera for all views of a scene, one for their moves). The batch axis
+    is sharded over ``devices`` (default: all local devices) on a 'batch' mesh axis and padded to at least
+    two episodes per device with masked episodes (`padded_size`).
+
+    ``progress``: one bar per batch.  ``keep_frames``: keep the sensor's RGB + depth in ``ep.frames``.
+    """
+    if int(steps) < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    steps = int(steps)
+    if not specs:
+        return []
+    mesh = batch_mesh(devices)
+    loaded: dict = {}
+    setups = []
+    for spec in specs:
+        cfg, label = episode_config(spec, preset, rules, config)
+        scene = spec.get("scene", "castle_60m")
+        if not isinstance(scene, Scene):
+            key = str(scene)
+            if key not in loaded:
+                loaded[key] = load_scene(scene)
+            scene = loaded[key]
+        setups.append(_setup(scene, cfg, spec.get("policy", "magician"), spec.get("seed", 0), spec.get("start"),
+                             label))
+    groups: dict = {}
+    for i, s in enumerate(setups):
+        groups.setdefault(s.group_key(), []).append(i)
+    out: list = [None] * len(setups)
+    for idx in groups.values():
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            names = sorted({setups[i].scene.name for i in idx})
+            desc = f"{len(idx)} episodes" if len(idx) > 1 else f"{names[0]} {setups[idx[0]].policy}"
+            bar = tqdm(total=steps + 1, desc=desc, unit="step")
+        eps = _run_group([setups[i] for i in idx], steps, mesh, keep_frames, bar)
+        if bar is not None:
+            bar.close()
+        for i, ep in zip(idx, eps):
+            out[i] = ep
+    return out
 
 
 def explore(scene: Scene | str, policy: str = "magician", steps: int = 100, seed: int = 0, *,
             start: int | None = None, preset: str = "cpu", rules: str | None = None,
             config: ExploreConfig | None = None, progress: bool = False, keep_frames: bool = False,
             **overrides) -> Episode:
-    """Run one episode and return its `Episode`.
+    """Run one episode and return its `Episode` (`explore_batch` of one episode).
 
     Args:
       scene: a `Scene` or anything `load_scene` accepts.
@@ -296,86 +564,14 @@ def explore(scene: Scene | str, policy: str = "magician", steps: int = 100, seed
       seed: seeds proxies, the map's subsampling, random moves; the start pose is ``start`` or
         ``seed % len(scene.start_indices)``.
       preset: size preset, "cpu" (default), "paper" or "tiny"; rules: "default" or "authors" (`config.RULES`;
-        None: "default" on a preset, ``config``'s own rules with ``config``); ``config`` replaces the preset; ``ExploreConfig`` fields given as keywords (n_beams=, horizon=,
-        replan_every=, occupancy=, ...) override both (`config.resolve`).
+        None: "default" on a preset, ``config``'s own rules with ``config``); ``config`` replaces the preset;
+        ``ExploreConfig`` fields given as keywords (n_beams=, horizon=, replan_every=, occupancy=, ...)
+        override both (`config.resolve`).
       progress: show a progress bar.  keep_frames: keep shaded RGB + depth of the sensor in ``ep.frames``.
     """
     check_policy(policy)
     if isinstance(scene, (str, Path)):
         scene = load_scene(scene)
-    if int(steps) < 1:
-        raise ValueError(f"steps must be >= 1, got {steps}")
-    cfg = resolve(preset, rules, config, **overrides)
-    steps, seed = int(steps), int(seed)
-    if not 0 <= seed < 2**31:
-        raise ValueError(f"seed must lie in [0, 2^31), got {seed}")
-    k_start = seed % len(scene.start_indices) if start is None else int(start)
-    if not 0 <= k_start < len(scene.start_indices):
-        raise ValueError(f"start must lie in [0, {len(scene.start_indices)}), got {start}")
-
-    t_wall = time.perf_counter()
-    s = _setup(scene, cfg, policy, seed)
-    space, st, task = s.task.space, s.statics, s.task
-    agent = s.agent.replace(pose=space.state(scene.start_indices[k_start]))
-    tracker = CoverageTracker.for_scene(scene, n=cfg.n_samples, seed=seed)
-    key = jax.random.PRNGKey(seed)
-
-    coverage = np.zeros(steps + 1)
-    c2w_hist = np.zeros((steps + 1, 4, 4), np.float32)
-    actions = np.full(steps, NO_ACTION, np.int64)
-    gains = np.zeros(steps, np.float32)
-    refused = np.zeros(steps, bool)
-    step_s, plan_s = np.zeros(steps + 1), np.zeros(steps + 1)
-    points, frames = [], []
-    queue: list[tuple[int, float]] = []  # planned (action, gain) still to execute
-    moves = _Moves()
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=steps + 1, desc=f"{scene.name} {policy}", unit="step")
-
-    for t in range(steps + 1):
-        t0 = time.perf_counter()
-        c2w = np.asarray(space.c2w(agent.pose))
-        c2w_hist[t] = c2w
-        if keep_frames:
-            depth_s, rgb = capture_depth(scene, s.cam_sensor, c2w, return_rgb=True)
-            frames.append((rgb, depth_s))
-        else:
-            depth_s = capture_depth(scene, s.cam_sensor, c2w)
-        pts = backproject(s.cam_sensor, c2w, depth_s)
-        points.append(pts)
-        coverage[t] = tracker.update(pts)
-        depth_p = capture_depth(scene, st.cam, c2w)
-        agent = _observe(st.cam, st.rules, st.mode, agent, task, jnp.asarray(c2w), jnp.asarray(depth_p))
-        if t == steps:
-            step_s[t] = time.perf_counter() - t0
-            break
-        key, k_act = jax.random.split(key)
-        t_dec = time.perf_counter()
-        agent, action, gain = _decide(s, agent, queue, moves, k_act)
-        plan_s[t] = time.perf_counter() - t_dec
-        actions[t], gains[t] = action, gain
-        if action != NO_ACTION:
-            pose, refused[t] = _execute(scene, space, agent.pose, action, s.margin, moves)
-            agent = agent.replace(pose=pose)
-            if refused[t]:
-                queue.clear()  # replan at once
-        step_s[t] = time.perf_counter() - t0
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(coverage=f"{coverage[t]:.3f}")
-    if bar is not None:
-        bar.update(1)
-        bar.close()
-
-    ep = Episode(scene=scene.name, policy=policy, seed=seed, start=k_start, steps=steps, coverage=coverage,
-                 auc=auc_of(coverage), final_coverage=float(coverage[-1]), c2w=c2w_hist, actions=actions,
-                 gains=gains, refused=refused, refusals=int(refused.sum()), step_s=step_s, plan_s=plan_s,
-                 wall_s=time.perf_counter() - t_wall, compile_s=float(plan_s[0]), config=cfg.to_dict(),
-                 preset=preset if config is None else "custom", rules=rules_name(cfg), checkpoint=s.checkpoint,
-                 points=np.concatenate(points))
-    if keep_frames:
-        ep.frames = frames
-    return ep
+    spec = dict(scene=scene, policy=policy, seed=seed, start=start, **overrides)
+    return explore_batch([spec], steps, preset, rules=rules, config=config, progress=progress,
+                         keep_frames=keep_frames)[0]

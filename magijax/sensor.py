@@ -112,8 +112,9 @@ def capture_depth(scene: Scene, cam: Camera, c2w, max_range: float | None = None
     return (out[0], rgb[0]) if single else (out, rgb)
 
 
-def backproject(cam: Camera, c2w, depth) -> np.ndarray:
-    """World points ``[M, 3]`` (float32) of the pixels with depth > 0 of one or many depth maps.
+def backproject_each(cam: Camera, c2w, depth) -> list[np.ndarray]:
+    """World points ``[M_i, 3]`` (float32) of the pixels with depth > 0 of each of many depth maps, one
+    array per map, from one device call.
 
     Args:
       c2w: ``[4, 4]`` or ``[B, 4, 4]``; depth: ``[H, W]`` or ``[B, H, W]`` z-depth.
@@ -121,7 +122,14 @@ def backproject(cam: Camera, c2w, depth) -> np.ndarray:
     poses, _ = _as_poses(c2w)
     depth = np.asarray(depth, np.float32).reshape(len(poses), cam.height, cam.width)
     pts, valid = jax.vmap(depth_to_points, (None, 0, 0))(cam, poses.astype(np.float32), depth)
-    return np.asarray(pts).reshape(-1, 3)[np.asarray(valid).reshape(-1)]
+    pts, valid = np.asarray(pts).reshape(len(poses), -1, 3), np.asarray(valid).reshape(len(poses), -1)
+    return [p[v] for p, v in zip(pts, valid)]
+
+
+def backproject(cam: Camera, c2w, depth) -> np.ndarray:
+    """World points ``[M, 3]`` (float32) of the pixels with depth > 0 of one or many depth maps, concatenated
+    (`backproject_each`)."""
+    return np.concatenate(backproject_each(cam, c2w, depth))
 
 
 def segment_hits_mesh(scene: Scene, start, end, margin: float = 0.0) -> np.ndarray:
