@@ -6,7 +6,7 @@ B magician episodes of one scene (seeds 0 .. B-1, start = seed) take their first
 compiled planning step (`explore._plan`: imagined-map refresh with the online step, then the beam search)
 runs (a) once per episode, as `explore` does, (b) once for the whole batch with `jax.vmap` over the
 episodes, (c) once for the whole batch with `jax.lax.map` (the episodes one after another inside one
-program). It prints, per batched form, whether each episode's plan (actions, gains), opacities and trained
+program; `explore_batch` now runs the latter). It prints, per batched form, whether each episode's plan (actions, gains), opacities and trained
 parameters equal the solo run bit for bit (else the largest difference), and the wall time of one call of
 each form after its compile, against the B solo calls in the same run. The episodes must share a pose-grid
 shape (the grid shape is static in the action space).
@@ -25,22 +25,22 @@ import jax.numpy as jnp
 import numpy as np
 
 import magijax.explore  # noqa: F401  (the module; `magijax.explore` the attribute is the function)
-from magijax.actions import empty_moves
 from magijax.config import resolve
 from magijax.scene import load_scene
 from magijax.sensor import capture_depth
 
 E = sys.modules["magijax.explore"]
+observe = jax.jit(E.observe_view, static_argnums=0)
 
 
 def first_views(scene, cfg, n):
     setups, agents, keys = [], [], []
     for seed in range(n):
         s = E._setup(scene, cfg, "magician", seed)
-        a = s.agent.replace(pose=s.task.space.state(scene.start_indices[seed % len(scene.start_indices)]))
+        a = s.agent
         c2w = np.asarray(s.task.space.c2w(a.pose))
         depth = capture_depth(scene, s.statics.cam, c2w)
-        a = E._observe(s.statics.cam, s.statics.rules, s.statics.mode, a, s.task, jnp.asarray(c2w), jnp.asarray(depth))
+        a = observe(s.statics, a, s.task, jnp.asarray(c2w), jnp.asarray(depth))
         setups.append(s)
         agents.append(a)
         keys.append(jax.random.split(jax.random.PRNGKey(seed))[1])
@@ -64,11 +64,11 @@ def main():
     scene = load_scene(args.scene)
     setups, agents, keys = first_views(scene, cfg, args.episodes)
     st = setups[0].statics
-    mem = jnp.asarray(empty_moves(E.REFUSED_MEMORY))
-    plan = lambda a, task, k: E._plan.__wrapped__(st, a, task, mem, mem, k)  # noqa: E731  the unjitted step
-    jax.block_until_ready([E._plan(st, a, s.task, mem, mem, k) for s, a, k in zip(setups, agents, keys)])  # compile
+    plan = lambda a, task, k: E.plan(st, a, task, k)  # noqa: E731  the planning step of an episode
+    solo_plan = jax.jit(plan)
+    jax.block_until_ready([solo_plan(a, s.task, k) for s, a, k in zip(setups, agents, keys)])  # compile
     t = time.perf_counter()
-    solo = [jax.block_until_ready(E._plan(st, a, s.task, mem, mem, k)) for s, a, k in zip(setups, agents, keys)]
+    solo = [jax.block_until_ready(solo_plan(a, s.task, k)) for s, a, k in zip(setups, agents, keys)]
     solo_s = time.perf_counter() - t
     stack = lambda *xs: jax.tree_util.tree_map(lambda *y: jnp.stack(y), *xs)  # noqa: E731
     batch = (stack(*agents), stack(*[s.task for s in setups]), jnp.stack(keys))

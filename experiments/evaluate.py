@@ -2,124 +2,43 @@
 
     python experiments/evaluate.py --out runs/eval [--scenes castle_60m,...] [--starts 0,1,2] [--steps 100]
                                    [--policies magician,greedy,random,frontier] [--preset cpu] [--rules authors]
-                                   [--nb 10 --nd 10] [--fog 0 ...] [--workers 2]
+                                   [--nb 10 --nd 10] [--fog 0 ...] [--batch-size 8] [--workers 1] [--ray auto]
 
 Every ExploreConfig field is a flag (`magijax.config.add_arguments`, the same flags as `magijax explore`).
-
-Each episode writes OUT/<scene>/<policy>_start<k>.json (its metrics.json) as soon as it ends; a rerun skips
-episodes already written, so an interrupted evaluation loses at most the episode in flight. Episodes run in
-the order start, scene, policy, so the first start of every scene is done first. ``--workers N`` runs N
-processes taking episodes from one queue, each pinned to one CPU core with single-threaded XLA (on this
-2-core machine two pinned workers finish about 1.8x more episodes per hour than one process using both
-cores); each worker's wall times are then single-core times. At the end (and with --table-only) it prints
-Markdown tables of means per policy and per scene, and the wall time per 100-step episode.
+The episodes (seed = start) run as a grid (`magijax.grid`): lockstep batches of ``--batch-size`` episodes
+(magician and greedy share batches; random and frontier have their own), in ``--workers`` local processes or
+as Ray tasks (``--ray``). Each finished episode is one result file under OUT/episodes/, named by the
+fingerprint of its settings; a rerun skips what is finished, and a rerun with other settings runs its own
+episodes instead of reporting the old ones. At the end (and with --table-only) it prints Markdown tables of
+means per policy and per scene, and the wall time per 100-step episode (in a batch, an episode's wall time is
+its batch's).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import subprocess
-import sys
-import time
-from pathlib import Path
 
 import numpy as np
 
-from magijax.config import add_arguments, config_from, enable_compilation_cache
+from magijax.config import add_arguments, config_from, enable_compilation_cache, overrides_from
+from magijax.grid import add_grid_arguments, load_records, resolve_jobs, run_grid_from
 from magijax.policies import POLICIES
 from magijax.scene import SPLITS
 
 
-def run(args) -> None:
-    from magijax import explore, load_scene
-
-    out = Path(args.out)
-    todo = [(s, p, k) for k in args.starts for s in args.scenes for p in args.policies
-            if not (out / s / f"{p}_start{k}.json").is_file()]
-    tag = "" if args.shard is None else f"worker {args.shard}: "
-    print(f"{tag}{len(todo)} episodes to run ({args.preset} preset, {args.steps} steps), results in {out}/",
-          flush=True)
-    scenes = {}
-    for i, (s, p, k) in enumerate(todo):
-        if args.shard is not None and ((out / s / f"{p}_start{k}.json").is_file()
-                                       or not claim(out / s / f"{p}_start{k}.claim")):
-            continue  # another worker has done it or has it
-        scene = scenes.setdefault(s, load_scene(s))
-        t = time.perf_counter()
-        ep = explore(scene, p, steps=args.steps, seed=k, start=k, config=args.config)
-        ep.preset, ep.rules = args.preset, args.rules
-        path = out / s / f"{p}_start{k}.json"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        m = ep.metrics()
-        m["load_avg"] = os.getloadavg()[0]
-        m["workers"] = args.workers
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(m))
-        tmp.replace(path)  # atomic: a killed run never leaves a half-written result
-        path.with_suffix(".claim").unlink(missing_ok=True)
-        print(f"{tag}[{i + 1}/{len(todo)}] {s:22s} {p:9s} start {k}: AUC {ep.auc:.3f} final {ep.final_coverage:.3f} "
-              f"refused {ep.refusals:3d}  {time.perf_counter() - t:6.1f} s", flush=True)
+def jobs_of(args) -> list[dict]:
+    """The grid: every scene x policy x start (seed = start), with the flags' settings."""
+    fields = overrides_from(args)
+    return [dict(scene=s, policy=p, seed=k, start=k, rules=args.rules, **fields)
+            for k in args.starts for s in args.scenes for p in args.policies]
 
 
-def check_resume(args) -> None:
-    """Refuse to resume into ``--out`` when its finished episodes were run with other settings (steps or the
-    resolved config), which would mix two experiments in one table."""
-    want = args.config.to_dict()
-    for f in sorted(Path(args.out).glob("*/*_start*.json")):
-        m = json.loads(f.read_text())
-        if m.get("config") != want or m.get("steps") != args.steps:
-            diff = sorted(k for k in want if (m.get("config") or {}).get(k) != want[k])
-            raise SystemExit(f"{f} was run with other settings ({'steps, ' if m.get('steps') != args.steps else ''}"
-                             f"{', '.join(diff) or 'config'}); use another --out or the same settings")
-
-
-def claim(path: Path) -> bool:
-    """Atomically claim one episode for this worker (workers take episodes from one shared queue)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-    except FileExistsError:
-        return False
-    os.write(fd, str(os.getpid()).encode())
-    os.close(fd)
-    return True
-
-
-def run_workers(args) -> None:
-    """Run ``args.workers`` pinned single-threaded copies of this script on one episode queue and wait."""
-    for stale in Path(args.out).glob("*/*.claim"):  # claims of an interrupted run
-        stale.unlink()
-    cores = sorted(os.sched_getaffinity(0))
-    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false"
-                                      " intra_op_parallelism_threads=1").strip())
-    procs = []
-    for i in range(args.workers):
-        core = cores[i % len(cores)]
-        cmd = [sys.executable, __file__, *sys.argv[1:], "--shard", str(i)]
-        procs.append(subprocess.Popen(cmd, env=env, preexec_fn=lambda c=core: os.sched_setaffinity(0, {c})))
-    try:
-        codes = [p.wait() for p in procs]
-    except KeyboardInterrupt:
-        for p in procs:
-            p.terminate()
-        raise
-    if any(codes):
-        raise SystemExit(f"a worker failed (exit codes {codes}); rerun to resume")
-
-
-def table(args) -> str:
-    out = Path(args.out)
+def table(args, records) -> str:
     rows = {}
-    for s in args.scenes:
-        for p in args.policies:
-            for k in args.starts:
-                f = out / s / f"{p}_start{k}.json"
-                if f.is_file():
-                    m = json.loads(f.read_text())
-                    rows.setdefault(p, []).append((s, m["auc"], m["final_coverage"], m["wall_s"], m["steps"],
-                                                   m["refusals"], k))
+    for m in records:
+        if m is not None:
+            rows.setdefault(m["policy"], []).append((m["scene"], m["auc"], m["final_coverage"], m["wall_s"], m["steps"],
+                                                     m["refusals"], m["start"]))
     lines = ["| policy | episodes | AUC | final coverage | refused moves / episode | wall s / 100 steps |",
              "|---|---|---|---|---|---|"]
     for p in args.policies:
@@ -171,31 +90,24 @@ def main():
     ap.add_argument("--policies", default=",".join(POLICIES))
     ap.add_argument("--starts", default="0,1,2")
     ap.add_argument("--steps", type=int, default=100)
-    ap.add_argument("--table-only", action="store_true")
-    ap.add_argument("--workers", type=int, default=1, help="parallel pinned single-threaded processes")
-    ap.add_argument("--shard", type=int, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--table-only", action="store_true", help="print the table of what is finished, run nothing")
+    add_grid_arguments(ap)
     add_arguments(ap)
     args = ap.parse_args()
     try:
-        args.config = config_from(args)
+        config_from(args)
     except ValueError as e:
         ap.error(str(e))
     args.scenes = [s for s in args.scenes.split(",") if s]
     args.policies = [p for p in args.policies.split(",") if p]
     args.starts = [int(k) for k in args.starts.split(",") if k]
-    if args.workers < 1:
-        ap.error("--workers must be >= 1")
-    if args.shard is None:
-        check_resume(args)
-    if not args.table_only:
+    jobs = jobs_of(args)
+    if args.table_only:
+        records = load_records(args.out, resolve_jobs(jobs, args.steps, args.preset))
+    else:
         enable_compilation_cache()
-        if args.workers > 1 and args.shard is None:
-            run_workers(args)
-        else:
-            run(args)
-    if args.shard is not None:
-        return
-    print(table(args))
+        records = run_grid_from(args, jobs)
+    print(table(args, records))
 
 
 if __name__ == "__main__":

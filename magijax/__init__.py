@@ -8,7 +8,7 @@ Pipeline: sensor -> map -> occupancy -> Gaussians -> render / gain -> plan -> ac
 from .actions import ActionSpace, drone_grid, wheeled
 from .camera import Camera
 from .config import ExploreConfig
-from .explore import Episode, explore
+from .explore import Episode, explore, explore_batch
 from .gain import coverage_gain, mark_observed
 from .gaussians import Gaussians
 from .metrics import CoverageTracker
@@ -21,5 +21,5 @@ __all__ = [
     "Camera", "Scene", "load_scene", "capture_depth", "backproject", "CoverageTracker",
     "Gaussians", "Render", "render", "coverage_gain", "mark_observed",
     "ActionSpace", "drone_grid", "wheeled", "Plan", "beam_search",
-    "ExploreConfig", "Episode", "explore",
+    "ExploreConfig", "Episode", "explore", "explore_batch",
 ]

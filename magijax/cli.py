@@ -3,6 +3,8 @@
     magijax explore                      run one exploration episode on a bundled scene (magician, cpu preset)
     magijax scenes                       list bundled scenes (and those in --scenes-dir / $MAGIJAX_SCENES)
     magijax capture --scene castle_60m   capture exact depth + RGB from the scene's start poses, report coverage
+    magijax grid --specs grid.json       run a grid of episodes (a JSON list of explore_batch specs) in lockstep
+                                         batches, locally or on Ray, one result file per episode, resumable
 """
 
 from __future__ import annotations
@@ -116,6 +118,25 @@ def cmd_explore(args) -> int:
     return 0
 
 
+def cmd_grid(args) -> int:
+    from .grid import run_grid_from
+
+    try:
+        specs = json.loads(Path(args.specs).read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{args.specs}: not valid JSON ({e})") from None
+    if not isinstance(specs, list) or not all(isinstance(s, dict) for s in specs):
+        raise ValueError(f"{args.specs} must hold a JSON list of episode specs (objects with scene, policy, seed, ...)")
+    records = run_grid_from(args, specs)
+    print("| scene | policy | seed | start | N_b | N_d | N_f | AUC | final coverage | refused |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for m in records:
+        c = m["config"]
+        print(f"| {m['scene']} | {m['policy']} | {m['seed']} | {m['start']} | {c['n_beams']} | {c['horizon']} | "
+              f"{c['replan_every']} | {m['auc']:.4f} | {m['final_coverage']:.4f} | {m['refusals']} |")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .config import add_arguments
     from .policies import POLICIES
@@ -143,6 +164,16 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--out", default=None, help="output folder (default runs/SCENE_POLICY_seedS)")
     add_arguments(e)
 
+    g = sub.add_parser("grid", parents=[common], help="run a grid of episodes in lockstep batches")
+    g.add_argument("--specs", required=True, help="JSON file: a list of specs, e.g. "
+                   '[{"scene": "castle_60m", "policy": "magician", "seed": 0, "n_beams": 5}]')
+    g.add_argument("--steps", type=int, default=100)
+    g.add_argument("--preset", default="cpu", help="size preset of specs that name none (default cpu)")
+    g.add_argument("--out", default="runs/grid", help="results folder (default runs/grid)")
+    from .grid import add_grid_arguments
+
+    add_grid_arguments(g)
+
     c = sub.add_parser("capture", parents=[common], help="capture depth + RGB from the start poses")
     c.add_argument("--scene", default="castle_60m", help="bundled name or mesh path")
     c.add_argument("--mesh", dest="scene", help="alias of --scene for a mesh path")
@@ -158,7 +189,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return {"scenes": cmd_scenes, "capture": cmd_capture, "explore": cmd_explore}[args.command](args)
+        if args.scenes_dir:
+            import os
+
+            os.environ["MAGIJAX_SCENES"] = args.scenes_dir  # grid workers load scenes by name too
+        return {"scenes": cmd_scenes, "capture": cmd_capture, "explore": cmd_explore,
+                "grid": cmd_grid}[args.command](args)
     except (FileNotFoundError, ValueError) as e:
         print(f"magijax: error: {e}", file=sys.stderr)
         return 2

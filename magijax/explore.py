@@ -1,4 +1,4 @@
-"""The closed perception-planning-action loop of the paper (one episode).
+"""The closed perception-planning-action loop of the paper: one episode, or many in lockstep.
 
 Each step t = 0 .. steps:
 1. capture exact depth at the current pose (`sensor.capture_depth`): once at the sensor resolution for the
@@ -7,8 +7,8 @@ Each step t = 0 .. steps:
 3. the imagined map takes the view (`imagine.observe`: the map's surface buffer, camera history and carving,
    and the novelty of the Gaussians observed from the visited pose);
 4. (t < steps) choose the next move with the policy: the beam-search policies run the planning step
-   (`policies.make_plan_step`: imagined-map refresh -> Gaussian opacities -> beam search) every N_f steps
-   and execute its first N_f moves;
+   (`policies.make_plan_step`: imagined-map refresh -> Gaussian opacities -> beam search) when their N_f
+   planned moves are used up and execute its first N_f moves;
 5. execute it. The simulator refuses a move whose segment meets the true mesh (`sensor.segment_hits_mesh`,
    with a margin of half the ground clearance): the agent stays, the step still counts, the refusal is
    counted, and a beam-search policy replans at once. Refused moves are invalid for every policy from then
@@ -17,11 +17,15 @@ Each step t = 0 .. steps:
 ``coverage[t]`` is the coverage after the capture at step t, so an episode of ``steps`` moves has ``steps + 1``
 values and its AUC (`metrics.auc`) is the trapezoid over them divided by ``steps``.
 
-Everything on device (map update, occupancy, planning, random and frontier moves) runs in three compiled
-programs (`_observe`, `_plan`, `_act`) whose static arguments are only the sizes and rules (`_Statics`);
-the scene's action space, thresholds and the episode's seed are run-time arguments, so episodes with the
-same config and shapes reuse the compiled programs (and, with `config.enable_compilation_cache`, so does a
-second process). Host work is the sensor, the coverage metric and bookkeeping.
+Batches (`explore_batch`; `explore` is a batch of one): episodes that can share a compiled step advance in
+lockstep, one device call of `_step` per step for the whole batch: settle the last move, observe, decide (a
+beam-search policy replans when its queue of planned moves is empty), propose the next move. Inside the
+call each device maps the episode step over its episodes (`lax.map`, bit-identical to one episode alone on
+a CPU); the batch axis is sharded over the local devices (`jax.shard_map`, a 'batch' mesh axis). The static
+arguments are only the sizes, the decision kind, the rules and the batch's N_b / N_d maxima; scenes,
+thresholds, seeds and (N_b, N_d, N_f) are run-time batch arrays, so one compile serves many batches. Host
+work is the sensor, the coverage metric and the simulator's collision test, batched per scene
+(docs/batching.md).
 """
 
 from __future__ import annotations
@@ -304,7 +308,8 @@ class _Setup:
     def group_key(self):
         """Episodes with equal keys share one lockstep batch (one compiled step)."""
         st = dataclasses.replace(self.statics, max_beams=0, max_horizon=0)
-        leaves, tree = jax.tree_util.tree_flatten((self.agent, self.task))
+        agent = self.agent.replace(queue=None, queue_gain=None)  # sized by the batch's largest horizon
+        leaves, tree = jax.tree_util.tree_flatten((agent, self.task))
         shapes = tuple((np.shape(x), np.result_type(x).str) for x in leaves)
         return st, tree, shapes, self.cam_sensor
 

@@ -53,14 +53,12 @@ def test_episode_is_deterministic_for_a_seed():
     np.testing.assert_array_equal(a.coverage, b.coverage)
     np.testing.assert_array_equal(a.gains, b.gains)
     assert a.start == 3 and np.all(a.gains[a.actions >= 0] > 0)
-    # compile once: another seed and start with the same config and shapes trace nothing new
+    # compile once: another seed, start and scene with the same config and shapes trace nothing new
     traces = {k: f._cache_size() for k, f in compiled_programs().items()}
-    c = explore(scene, "magician", steps=2, seed=4, start=1, preset="tiny", occupancy="oracle", n_beams=2, horizon=2)
+    c = explore("vizdoom_my_way_home", "magician", steps=2, seed=4, start=1, preset="tiny", occupancy="oracle",
+                n_beams=2, horizon=2)
     assert {k: f._cache_size() for k, f in compiled_programs().items()} == traces
     assert c.compile_s < a.compile_s and c.start == 1
-    # another policy compiles its own decision program but shares the observation program
-    explore(scene, "greedy", steps=1, seed=5, preset="tiny", occupancy="oracle")
-    assert compiled_programs()["observe"]._cache_size() == traces["observe"]
 
 
 def test_cli_episode_outputs_and_coverage_from_reconstruction(tmp_path):

@@ -1,0 +1,299 @@
+"""Grids of episodes: batches of `explore_batch` run in local processes (default) or as Ray tasks, one result
+file per finished episode, resumable.
+
+    from magijax.grid import run_grid
+    specs = [dict(scene=s, policy="magician", seed=k, start=k, n_beams=nb, horizon=nd)
+             for s in ("castle_60m", "bullring_arena") for k in range(3) for nb in (1, 5, 10) for nd in (1, 5, 10)]
+    records = run_grid(specs, "runs/ablation", steps=100, preset="cpu")            # local processes
+    records = run_grid(specs, "runs/ablation", steps=100, ray="auto")              # a Ray cluster
+
+Each spec is an `explore_batch` spec with a scene *name or path* (JSON-able, so it can travel to another
+machine). The grid resolves every spec (`explore.episode_config`) and gives it a fingerprint: the SHA-256
+of everything that decides the episode (scene name and mesh file digest, policy, seed, start, steps, the
+full resolved config, the learned checkpoint's weights digest). Its result is
+``OUT/episodes/<scene>/<policy>_seed<S>_start<K>_<fingerprint[:12]>.json``: the episode's metrics.json plus
+``fingerprint`` and ``spec``, written to a temporary name and renamed, so a killed grid never leaves half a
+file. A rerun of the same grid skips every episode whose file exists and runs the others; a grid with other
+settings has other fingerprints, so it never mistakes old results for its own.
+
+Pending episodes are sorted so that episodes that share a compiled step are together (`batch_key`), then cut
+into batches of at most ``batch_size``; each batch is one `explore_batch` call (one lockstep batch, one
+device call per step) in a worker:
+
+- local (default): ``workers`` processes of a `concurrent.futures.ProcessPoolExecutor` (spawned; with
+  ``pin=True`` each is pinned to its own CPU core with single-threaded XLA). The workers live for the whole
+  grid, so a program compiled for one batch serves the next batches of the same shape.
+- Ray (``ray="auto"`` for a running cluster, an address, or "local" to start one here; the ``[cluster]``
+  extra): every batch is a Ray task (`ray.remote`, ``num_cpus=cpus_per_task``) and the results come back
+  to this process, which writes them. Workers on other machines need magijax, its checkpoint and the scenes
+  (bundled names, or the same paths / ``$MAGIJAX_SCENES``).
+
+Ctrl-C stops the grid after cancelling what has not started; finished episodes stay on disk.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import hashlib
+import json
+import multiprocessing
+import os
+import sys
+from pathlib import Path
+
+RESULTS = "episodes"
+RUN_TIME_FIELDS = ("n_beams", "horizon", "replan_every", "safety_radii", "tolerance_radii", "n_samples")
+
+
+def _file_digest(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _scene_identity(scene: str, cache: dict) -> dict:
+    """Name and mesh digest of a scene given by name or path (digest of its file and settings JSON)."""
+    if scene not in cache:
+        from .scene import load_scene
+
+        s = load_scene(scene)
+        digest = None
+        if s.path is not None:
+            path = Path(s.path)
+            digest = _file_digest(path)
+            side = path.with_suffix(".json")
+            if side.is_file():
+                digest = hashlib.sha256((digest + _file_digest(side)).encode()).hexdigest()
+        cache[scene] = {"name": s.name, "mesh_sha256": digest}
+    return cache[scene]
+
+
+def resolve_jobs(specs: list[dict], steps: int, preset: str = "cpu", rules: str | None = None) -> list[dict]:
+    """The grid's episodes, each a JSON-able job: ``spec`` (what `explore_batch` runs), ``config`` (the
+    resolved `ExploreConfig` as a dict), ``fingerprint`` and ``name`` (its result file, relative)."""
+    from .explore import SPEC_KEYS, episode_config
+    from .occupancy.backends import default_checkpoint
+    from .occupancy.model import read_checkpoint_info
+    from .policies import check_policy
+
+    scenes: dict = {}
+    weights = None
+    jobs = []
+    for spec in specs:
+        if not isinstance(spec.get("scene", "castle_60m"), (str, os.PathLike)):
+            raise ValueError("grid specs name their scene (a bundled name or a mesh path), so that a worker can load it")
+        spec = {"scene": str(spec.get("scene", "castle_60m")), "policy": check_policy(spec.get("policy", "magician")),
+                "seed": int(spec.get("seed", 0)), **{k: v for k, v in spec.items() if k not in ("scene", "policy", "seed")}}
+        if "config" in spec:
+            raise ValueError("grid specs give settings as fields (n_beams=, ...) and preset= / rules=, not config=")
+        spec.setdefault("preset", preset)
+        if rules is not None:
+            spec.setdefault("rules", rules)
+        cfg, _ = episode_config(spec)
+        ident = _scene_identity(spec["scene"], scenes)
+        checkpoint = None
+        if cfg.occupancy == "learned":
+            weights = weights or read_checkpoint_info(default_checkpoint())["weights_sha256"]
+            checkpoint = weights
+        decided = {"scene": ident, "policy": spec["policy"], "seed": spec["seed"], "start": spec.get("start"),
+                   "steps": int(steps), "config": cfg.to_dict(), "checkpoint_sha256": checkpoint}
+        fp = hashlib.sha256(json.dumps(decided, sort_keys=True).encode()).hexdigest()
+        start = "auto" if spec.get("start") is None else spec["start"]
+        name = f"{ident['name']}/{spec['policy']}_seed{spec['seed']}_start{start}_{fp[:12]}.json"
+        unknown = set(spec) - set(SPEC_KEYS) - set(cfg.to_dict())
+        assert not unknown, unknown  # episode_config has refused them
+        jobs.append({"spec": spec, "config": cfg.to_dict(), "fingerprint": fp, "name": name, "steps": int(steps)})
+    return jobs
+
+
+def batch_key(job: dict) -> tuple:
+    """Jobs with equal keys can share a lockstep batch: the same decision kind and the same settings apart
+    from the run-time ones (`RUN_TIME_FIELDS`: N_b, N_d, N_f, ...)."""
+    from .policies import PLANNING_POLICIES
+
+    policy = job["spec"]["policy"]
+    kind = "plan" if policy in PLANNING_POLICIES else policy
+    return (kind,) + tuple(sorted((k, repr(v)) for k, v in job["config"].items() if k not in RUN_TIME_FIELDS))
+
+
+def make_batches(jobs: list[dict], batch_size: int) -> list[list[dict]]:
+    """Pending jobs in batches of at most ``batch_size``, each of one `batch_key` (order kept within a key)."""
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    by_key: dict = {}
+    for j in jobs:
+        by_key.setdefault(batch_key(j), []).append(j)
+    return [group[i:i + batch_size] for group in by_key.values() for i in range(0, len(group), batch_size)]
+
+
+def run_batch(jobs: list[dict]) -> list[dict]:
+    """The unit of work of a grid (a local process's task or a Ray task): one `explore_batch` of the jobs;
+    returns each episode's record (metrics.json content, ``fingerprint``, ``spec``)."""
+    from .explore import explore_batch
+
+    steps = {j["steps"] for j in jobs}
+    if len(steps) != 1:
+        raise ValueError(f"a batch runs one number of steps, got {sorted(steps)}")
+    eps = explore_batch([j["spec"] for j in jobs], steps=steps.pop())
+    out = []
+    for j, ep in zip(jobs, eps):
+        if ep.config != j["config"]:
+            raise RuntimeError(f"episode {j['name']} ran with another config than the grid resolved")
+        rec = ep.metrics()
+        rec.update(fingerprint=j["fingerprint"], spec=j["spec"], load_avg=os.getloadavg()[0])
+        out.append(rec)
+    return out
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file in the same folder and a rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def load_records(out: str | os.PathLike, jobs: list[dict]) -> list[dict | None]:
+    """The finished records of ``jobs`` in ``out`` (None where not finished)."""
+    root = Path(out) / RESULTS
+    recs = []
+    for j in jobs:
+        f = root / j["name"]
+        rec = json.loads(f.read_text()) if f.is_file() else None
+        if rec is not None and rec.get("fingerprint") != j["fingerprint"]:
+            raise ValueError(f"{f} holds another episode (fingerprint {rec.get('fingerprint')}); remove it")
+        recs.append(rec)
+    return recs
+
+
+_CORE = None
+
+
+def _init_worker(counter, pin: bool) -> None:
+    """Pool initializer: pin this worker to its own core, XLA single-threaded (before jax starts)."""
+    global _CORE
+    with counter.get_lock():
+        i = counter.value
+        counter.value += 1
+    if pin and hasattr(os, "sched_setaffinity"):
+        cores = sorted(os.sched_getaffinity(0))
+        _CORE = cores[i % len(cores)]
+        os.sched_setaffinity(0, {_CORE})
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false"
+                                   " intra_op_parallelism_threads=1").strip()
+    from .config import enable_compilation_cache
+
+    enable_compilation_cache()
+
+
+def _local_results(batches, workers: int, pin: bool):
+    """Yield each batch's records as it finishes, from ``workers`` spawned processes."""
+    ctx = multiprocessing.get_context("spawn")
+    counter = ctx.Value("i", 0)
+    pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
+                                  initargs=(counter, pin))
+    complete = False
+    try:
+        futures = [pool.submit(run_batch, b) for b in batches]
+        for f in cf.as_completed(futures):
+            yield f.result()
+        complete = True
+    finally:
+        # interrupted: do not wait for the batches in flight (the executor offers no public way to stop them)
+        procs = [] if complete else list((getattr(pool, "_processes", None) or {}).values())
+        pool.shutdown(wait=complete, cancel_futures=True)
+        for p in procs:
+            p.terminate()
+
+
+def _ray_results(batches, address: str, cpus_per_task: float):
+    """Yield each batch's records as its Ray task finishes."""
+    try:
+        import ray
+    except ImportError:
+        raise ValueError("ray is not installed; pip install -e '.[cluster]' (or run without --ray)") from None
+    if not ray.is_initialized():
+        ray.init(address=None if address == "local" else address, log_to_driver=False)
+    task = ray.remote(num_cpus=cpus_per_task)(run_batch)
+    refs = [task.remote(b) for b in batches]
+    try:
+        while refs:
+            done, refs = ray.wait(refs, num_returns=1)
+            yield ray.get(done[0])
+    finally:
+        for r in refs:
+            ray.cancel(r, force=True)
+
+
+def run_grid(specs: list[dict], out: str | os.PathLike, *, steps: int = 100, preset: str = "cpu",
+             rules: str | None = None, batch_size: int = 8, workers: int = 1, pin: bool = False,
+             ray: str | None = None, cpus_per_task: float = 1.0, progress: bool = True) -> list[dict]:
+    """Run every episode of ``specs`` not yet in ``out`` and return all their records, in spec order.
+
+    ``batch_size``: episodes per lockstep batch.  ``workers``: local processes (``pin``: one core each,
+    single-threaded XLA).  ``ray``: run the batches as Ray tasks instead ("auto", an address, or "local").
+    """
+    jobs = resolve_jobs(specs, steps, preset, rules)
+    names = [j["name"] for j in jobs]
+    if len(set(names)) != len(names):
+        raise ValueError("the grid lists the same episode twice")
+    root = Path(out) / RESULTS
+    root.mkdir(parents=True, exist_ok=True)
+    done = load_records(out, jobs)
+    todo = [j for j, r in zip(jobs, done) if r is None]
+    batches = make_batches(todo, batch_size)
+    where = f"Ray ({ray})" if ray else f"{workers} local process{'es' if workers > 1 else ''}"
+    print(f"{len(jobs) - len(todo)} of {len(jobs)} episodes done; {len(todo)} to run in {len(batches)} batches "
+          f"on {where}; results in {root}/", flush=True)
+    bar = None
+    if progress and todo:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(todo), desc="episodes", unit="ep")
+    finished = 0
+    results = _ray_results(batches, ray, cpus_per_task) if ray else _local_results(batches, workers, pin)
+    by_fp = {j["fingerprint"]: j for j in todo}
+    try:
+        for recs in results:
+            for rec in recs:
+                write_atomic(root / by_fp[rec["fingerprint"]]["name"], json.dumps(rec))
+                finished += 1
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(last=f"{rec['scene']} {rec['policy']} AUC {rec['auc']:.3f}")
+    except KeyboardInterrupt:
+        if bar is not None:
+            bar.close()
+        print(f"\ninterrupted: {len(jobs) - len(todo) + finished} of {len(jobs)} episodes finished and kept in "
+              f"{root}/; rerun the same command to resume", file=sys.stderr, flush=True)
+        raise
+    finally:
+        results.close()
+    if bar is not None:
+        bar.close()
+    return load_records(out, jobs)
+
+
+def add_grid_arguments(parser) -> None:
+    """The grid flags of the experiment scripts and ``magijax grid``: --batch-size, --workers, --pin, --ray,
+    --cpus-per-task."""
+    g = parser.add_argument_group("grid (magijax.grid)")
+    g.add_argument("--batch-size", type=int, default=8, help="episodes per lockstep batch (default 8)")
+    g.add_argument("--workers", type=int, default=1, help="local worker processes (default 1)")
+    g.add_argument("--pin", action="store_true", help="pin each local worker to one core, single-threaded XLA")
+    g.add_argument("--ray", default=None, metavar="ADDRESS",
+                   help="run batches as Ray tasks: auto (a running cluster), an address, or local")
+    g.add_argument("--cpus-per-task", type=float, default=1.0, help="Ray CPUs reserved per batch (default 1)")
+
+
+def run_grid_from(args, specs: list[dict]) -> list[dict]:
+    """`run_grid` with the flags of `add_grid_arguments` (and --out, --steps, --preset); Ctrl-C exits 130."""
+    if args.workers < 1:
+        raise SystemExit("--workers must be >= 1")
+    try:
+        return run_grid(specs, args.out, steps=args.steps, preset=args.preset, batch_size=args.batch_size,
+                        workers=args.workers, pin=args.pin, ray=args.ray, cpus_per_task=args.cpus_per_task)
+    except KeyboardInterrupt:
+        raise SystemExit(130) from None

@@ -1,0 +1,130 @@
+"""Batched episodes (`explore_batch`), sharding over devices, and grids (`magijax.grid`, locally and on Ray)."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+from magijax.explore import compiled_programs, explore, explore_batch, padded_size
+from magijax.grid import load_records, resolve_jobs, run_grid
+
+TIMING = ("wall_s", "compile_s", "plan_s", "step_s", "batch")
+
+
+def same_episode(a: dict, b: dict) -> None:
+    """Two metrics.json contents equal bit for bit, wall times and batch size aside."""
+    assert set(a) == set(b)
+    for k in a:
+        if k not in TIMING:
+            assert a[k] == b[k], k
+
+
+# two scenes (an outdoor and an indoor one, other grid shapes), three (N_b, N_d) settings, N_f = 2, greedy
+MIXED = [dict(scene="castle_60m", policy="magician", seed=0, n_beams=3, horizon=3),
+         dict(scene="vizdoom_my_way_home", policy="magician", seed=1, n_beams=2, horizon=2, replan_every=2),
+         dict(scene="castle_60m", policy="greedy", seed=2),
+         dict(scene="vizdoom_my_way_home", policy="magician", seed=3, n_beams=3, horizon=3)]
+
+
+def test_batch_equals_each_episode_alone_and_compiles_once():
+    step = compiled_programs()["step"]
+    eps = explore_batch(MIXED, steps=4, preset="tiny")
+    assert [e.batch for e in eps] == [4] * 4
+    for spec, ep in zip(MIXED, eps):
+        alone = explore(**spec, steps=4, preset="tiny")
+        assert alone.batch == 1
+        same_episode(ep.metrics(), alone.metrics())
+    assert eps[0].config["n_beams"] == 3 and eps[1].config["replan_every"] == 2
+    assert len(set(map(tuple, (e.actions for e in eps)))) > 1  # the episodes did differ
+    # other scenes, seeds, starts and settings within the batch's maxima reuse the compiled step
+    n = step._cache_size()
+    other = [dict(MIXED[i], seed=10 + i, start=i, scene=("bullring_arena", "openarena_oa_dm4")[i % 2])
+             for i in range(4)]
+    other[0]["horizon"], other[2]["policy"] = 1, "magician"
+    explore_batch(other, steps=1, preset="tiny")
+    assert step._cache_size() == n
+
+
+def test_padding_keeps_two_episodes_per_device():
+    assert [padded_size(b, 1) for b in (1, 2, 3)] == [2, 2, 3]
+    assert [padded_size(b, 2) for b in (1, 3, 4, 5)] == [4, 4, 4, 6]
+
+
+SHARDED = textwrap.dedent("""
+    import json, sys
+    import jax
+    from magijax.explore import explore_batch
+    assert jax.local_device_count() == 2
+    specs = [dict(scene="castle_60m", seed=s, n_beams=2, horizon=2, occupancy="oracle") for s in range(3)]
+    a = explore_batch(specs, steps=3, preset="tiny")                                # 3 episodes on 2 devices
+    b = explore_batch(specs, steps=3, preset="tiny", devices=jax.local_devices()[:1])
+    print(json.dumps([[e.coverage.tolist(), e.c2w.tolist(), e.gains.tolist()] for e in a + b]))
+""")
+
+
+def test_sharded_over_two_devices_equals_one_device():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    out = subprocess.run([sys.executable, "-c", SHARDED], env=env, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    eps = json.loads(out.stdout.strip().splitlines()[-1])
+    for a, b in zip(eps[:3], eps[3:]):
+        assert a[:2] == b[:2]  # coverage and poses bit for bit
+        # XLA compiles the partitioned program on its own: imagined gains may differ in the last bit
+        np.testing.assert_allclose(a[2], b[2], rtol=1e-6)
+
+
+GRID = [dict(scene=s, policy="magician", seed=k, n_beams=nb, horizon=2, occupancy="carving")
+        for s, k, nb in (("castle_60m", 0, 1), ("castle_60m", 1, 2), ("vizdoom_my_way_home", 0, 2))]
+
+
+def test_grid_on_ray_equals_local_and_resumes(tmp_path):
+    ray = pytest.importorskip("ray", reason="the [cluster] extra (Ray) is part of the test extras")
+    local = run_grid(GRID, tmp_path / "local", steps=3, preset="tiny", batch_size=2, progress=False)
+    files = sorted((tmp_path / "local" / "episodes").rglob("*.json"))
+    assert len(files) == 3 and not list((tmp_path / "local").rglob("*.tmp"))
+    for rec, spec in zip(local, GRID):
+        assert rec["config"]["n_beams"] == spec["n_beams"] and rec["spec"]["scene"] == spec["scene"]
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        on_ray = run_grid(GRID, tmp_path / "ray", steps=3, preset="tiny", batch_size=2, ray="auto", progress=False)
+    finally:
+        ray.shutdown()
+    for a, b in zip(local, on_ray):
+        same_episode({k: v for k, v in a.items() if k != "load_avg"}, {k: v for k, v in b.items() if k != "load_avg"})
+    # a rerun runs nothing; other settings are other episodes, never the old results
+    stamp = [f.stat().st_mtime_ns for f in files]
+    again = run_grid(GRID, tmp_path / "local", steps=3, preset="tiny", batch_size=2, progress=False)
+    assert again == local and [f.stat().st_mtime_ns for f in files] == stamp
+    assert load_records(tmp_path / "local", resolve_jobs(GRID, 4, "tiny")) == [None] * 3
+
+
+KILLED = textwrap.dedent("""
+    import sys
+    from magijax.grid import run_grid
+    sys.path.insert(0, sys.argv[2])
+    from test_batch import GRID
+    run_grid(GRID, sys.argv[1], steps=3, preset="tiny", batch_size=1, progress=False)
+""")
+
+
+def test_killed_grid_resumes_to_the_same_results(tmp_path):
+    reference = run_grid(GRID, tmp_path / "ref", steps=3, preset="tiny", batch_size=1, progress=False)
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-c", KILLED, str(out), os.path.dirname(__file__)],
+                            start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 300
+    while time.time() < deadline and not list((out / "episodes").rglob("*.json")) and proc.poll() is None:
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)  # the grid and its workers, mid-grid
+    proc.wait()
+    n_done = len(list((out / "episodes").rglob("*.json")))
+    assert 1 <= n_done, proc.stderr.read().decode()[-2000:]
+    resumed = run_grid(GRID, out, steps=3, preset="tiny", batch_size=1, progress=False)
+    for a, b in zip(reference, resumed):
+        same_episode({k: v for k, v in a.items() if k != "load_avg"}, {k: v for k, v in b.items() if k != "load_avg"})
