@@ -12,7 +12,8 @@ Two measurements, each in fresh processes with a cold persistent compilation cac
    episodes one by one, each its own ``magijax explore`` process (as a grid ran before batching): wall time
    of the whole grid from outside, compile included; the ratio is the speed-up.
 
-``--quick`` uses the tiny preset and B = 1, 2, 4 (a smoke run, no figures). Prints Markdown tables.
+``--host-devices N``: JAX CPU devices per process (`config.use_host_devices`; default: the cores, as the CLI
+does), so a batch's shards run in parallel. ``--quick`` uses the tiny preset and B = 1, 2, 4 (a smoke run, no figures). Prints Markdown tables.
 """
 
 from __future__ import annotations
@@ -33,7 +34,9 @@ GRID = [(1, 1), (2, 2), (5, 5), (10, 10), (2, 5), (5, 2), (10, 5), (5, 10)]  # (
 
 def child(args) -> None:
     """Run one batch in this process and print its figures as JSON."""
-    from magijax.config import enable_compilation_cache
+    from magijax.config import enable_compilation_cache, use_host_devices
+
+    use_host_devices()  # $MAGIJAX_HOST_DEVICES, set by the parent
     from magijax.explore import explore_batch
 
     enable_compilation_cache()
@@ -45,11 +48,11 @@ def child(args) -> None:
     print(json.dumps({"wall_s": wall, "compile_s": eps[0].compile_s, "first_step_s": float(step_s[0]),
                       "later_steps_s": float(step_s[1:].sum()), "batch": eps[0].batch,
                       "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
-                      "final_coverage": [e.final_coverage for e in eps]}))
+                      "devices": eps[0].devices, "final_coverage": [e.final_coverage for e in eps]}))
 
 
-def run_child(specs, steps, preset, cache) -> dict:
-    env = dict(os.environ, MAGIJAX_COMPILE_CACHE=cache)
+def run_child(specs, steps, preset, cache, devices) -> dict:
+    env = dict(os.environ, MAGIJAX_COMPILE_CACHE=cache, MAGIJAX_HOST_DEVICES=str(devices))
     cmd = [sys.executable, __file__, "_child", "--specs", json.dumps(specs), "--steps", str(steps), "--preset", preset]
     t = time.perf_counter()
     out = subprocess.run(cmd, env=env, capture_output=True, text=True)
@@ -71,14 +74,19 @@ def main():
     ap.add_argument("--steps", type=int, default=10, help="steps of each grid episode (default 10)")
     ap.add_argument("--sweep-steps", type=int, default=5, help="steps of the throughput sweep (default 5)")
     ap.add_argument("--json", default=None, help="also write the figures here")
+    ap.add_argument("--host-devices", type=int, default=None,
+                    help="JAX CPU devices per process (config.use_host_devices; default: the cores)")
     args = ap.parse_args()
     if args.cmd == "_child":
         return child(args)
     preset = "tiny" if args.quick else "cpu"
+    from magijax.config import use_host_devices
+
+    devices = use_host_devices(args.host_devices)
     sizes = (1, 2, 4) if args.quick else (1, 4, 16)
     steps, sweep_steps = (3, 2) if args.quick else (args.steps, args.sweep_steps)
     head = (f"castle_60m, magician, {preset} preset | {platform.machine()} {os.cpu_count()} cores, "
-            f"load {os.getloadavg()[0]:.2f} at start, {time.strftime('%Y-%m-%d')}")
+            f"{devices} host device(s) per process, load {os.getloadavg()[0]:.2f} at start, {time.strftime('%Y-%m-%d')}")
     print(head, flush=True)
     results = {"machine": head, "sweep": [], "grid": {}}
     print(f"\nThroughput ({sweep_steps} steps per episode, one lockstep batch per process):\n")
@@ -87,7 +95,7 @@ def main():
     for b in sizes:
         specs = [dict(scene="castle_60m", policy="magician", seed=s) for s in range(b)]
         with tempfile.TemporaryDirectory() as cache:
-            r = run_child(specs, sweep_steps, preset, cache)
+            r = run_child(specs, sweep_steps, preset, cache, devices)
         r["B"] = b
         r["episode_steps_per_s"] = b * sweep_steps / r["later_steps_s"]
         results["sweep"].append(r)
@@ -101,10 +109,10 @@ def main():
     grid = [dict(scene="castle_60m", policy="magician", seed=0, n_beams=nb, horizon=nd) for nb, nd in GRID]
     print(f"\n{len(grid)}-episode (N_b, N_d) grid, {steps} steps each, compile included:\n", flush=True)
     with tempfile.TemporaryDirectory() as cache:
-        batched = run_child(grid, steps, preset, cache)
+        batched = run_child(grid, steps, preset, cache, devices)
     one_by_one = []
     with tempfile.TemporaryDirectory() as cache, tempfile.TemporaryDirectory() as outs:
-        env = dict(os.environ, MAGIJAX_COMPILE_CACHE=cache)
+        env = dict(os.environ, MAGIJAX_COMPILE_CACHE=cache, MAGIJAX_HOST_DEVICES=str(devices))
         for nb, nd in GRID:
             cmd = [sys.executable, "-m", "magijax.cli", "explore", "--scene", "castle_60m", "--policy", "magician",
                    "--seed", "0", "--steps", str(steps), "--preset", preset, "--nb", str(nb), "--nd", str(nd),

@@ -20,7 +20,7 @@ import argparse
 
 import numpy as np
 
-from magijax.config import add_arguments, config_from, enable_compilation_cache, overrides_from
+from magijax.config import add_arguments, config_from, enable_compilation_cache, overrides_from, use_host_devices
 from magijax.grid import add_grid_arguments, load_records, resolve_jobs, run_grid_from
 from magijax.policies import POLICIES
 from magijax.scene import SPLITS
@@ -84,6 +84,7 @@ def table(args, records) -> str:
 
 
 def main():
+    use_host_devices()  # before JAX starts
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="runs/eval")
     ap.add_argument("--scenes", default=",".join(SPLITS["dev"]), help="comma-separated (default: the dev split)")

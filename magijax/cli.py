@@ -187,6 +187,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    from .config import use_host_devices
+
+    use_host_devices()  # before JAX starts: a batch's shards run in parallel on the CPU's cores
     args = build_parser().parse_args(argv)
     try:
         if args.scenes_dir:

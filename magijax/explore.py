@@ -53,7 +53,8 @@ from .planner import PlannerConfig, PlanState
 from .policies import (PLANNING_POLICIES, check_policy, frontier_action, make_plan_step, proxy_neighbours,
                        random_action)
 from .scene import Scene, load_scene
-from .sensor import DEFAULT_MAX_RANGE_FRACTION, backproject_each, capture_depth, segment_hits_mesh
+from .sensor import (DEFAULT_MAX_RANGE_FRACTION, backproject_each, capture_depth, capture_depths,
+                     segment_hits_mesh)
 
 REFUSED_MEMORY = 256  # refused moves remembered per episode (a ring)
 FLOWN_MEMORY = 256  # distinct flown moves remembered per episode (a ring)
@@ -99,6 +100,7 @@ class Episode:
     rules: str = "default"
     checkpoint: dict | None = None
     batch: int = 1
+    devices: int = 1
     points: np.ndarray = dataclasses.field(repr=False, default=None)
 
     def metrics(self) -> dict:
@@ -108,7 +110,8 @@ class Episode:
                 "coverage": self.coverage.tolist(), "c2w": self.c2w.tolist(), "actions": self.actions.tolist(),
                 "gains": self.gains.tolist(), "refusals": self.refusals, "refused": self.refused.tolist(),
                 "wall_s": self.wall_s, "compile_s": self.compile_s, "plan_s": self.plan_s.tolist(),
-                "step_s": self.step_s.tolist(), "batch": self.batch, "preset": self.preset, "rules": self.rules,
+                "step_s": self.step_s.tolist(), "batch": self.batch, "devices": self.devices,
+                "preset": self.preset, "rules": self.rules,
                 "config": self.config, "checkpoint": self.checkpoint}
 
 
@@ -426,13 +429,13 @@ def _run_group(setups: list[_Setup], steps: int, mesh, keep_frames: bool, bar) -
 
     for t in range(steps + 1):
         t0 = time.perf_counter()
-        for idx in scenes.values():  # the host side: one embree call per camera for all views of a scene
+        for idx in scenes.values():  # the host side: one embree call for all views of a scene
             scene, cam_s = setups[idx[0]].scene, setups[idx[0]].cam_sensor
             if keep_frames:
                 depth_s, rgb = capture_depth(scene, cam_s, c2w[idx], return_rgb=True)
+                depth_p[idx] = capture_depth(scene, st.cam, c2w[idx])
             else:
-                depth_s, rgb = capture_depth(scene, cam_s, c2w[idx]), None
-            depth_p[idx] = capture_depth(scene, st.cam, c2w[idx])
+                (depth_s, depth_p[idx]), rgb = capture_depths(scene, (cam_s, st.cam), c2w[idx]), None
             for k, (i, pts) in enumerate(zip(idx, backproject_each(cam_s, c2w[idx], depth_s))):
                 recs[i].c2w[t] = c2w[i]
                 recs[i].points.append(pts)
@@ -473,7 +476,7 @@ def _run_group(setups: list[_Setup], steps: int, mesh, keep_frames: bool, bar) -
                      actions=r.actions, gains=r.gains, refused=r.refused, refusals=int(r.refused.sum()),
                      step_s=r.step_s, plan_s=r.plan_s, wall_s=wall, compile_s=float(r.plan_s[0]),
                      config=s.cfg.to_dict(), preset=s.preset, rules=rules_name(s.cfg), checkpoint=s.checkpoint,
-                     points=np.concatenate(r.points), batch=b)
+                     points=np.concatenate(r.points), batch=b, devices=int(mesh.devices.size))
         if keep_frames:
             ep.frames = r.frames
         eps.append(ep)
@@ -512,7 +515,7 @@ def explore_batch(specs: list[dict], steps: int = 100, preset: str = "cpu", *, r
     may mix scenes, starts, seeds and (N_b, N_d, N_f), which are run-time values. Each step of a batch is
     one device call (map update, imagined-map refresh and beam search, for every episode), compiled once
     per batch shape (the batch's N_b / N_d maxima, the padded size); the episodes' host work of a step is
-    batched too (one embree call per camera for all views of a scene, one for their moves). The batch axis
+    batched too (one embree call for all views of a scene, both cameras, one for their moves). The batch axis
     is sharded over ``devices`` (default: all local devices) on a 'batch' mesh axis and padded to at least
     two episodes per device with masked episodes (`padded_size`).
 

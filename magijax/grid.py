@@ -128,9 +128,14 @@ def make_batches(jobs: list[dict], batch_size: int) -> list[list[dict]]:
     return [group[i:i + batch_size] for group in by_key.values() for i in range(0, len(group), batch_size)]
 
 
-def run_batch(jobs: list[dict]) -> list[dict]:
+def run_batch(jobs: list[dict], host_devices: int | None = None) -> list[dict]:
     """The unit of work of a grid (a local process's task or a Ray task): one `explore_batch` of the jobs;
-    returns each episode's record (metrics.json content, ``fingerprint``, ``spec``)."""
+    returns each episode's record (metrics.json content, ``fingerprint``, ``spec``). ``host_devices``: split
+    the CPU into that many devices first (`config.use_host_devices`; no effect once JAX has started)."""
+    if host_devices:
+        from .config import use_host_devices
+
+        use_host_devices(host_devices)
     from .explore import explore_batch
 
     steps = {j["steps"] for j in jobs}
@@ -168,23 +173,24 @@ def load_records(out: str | os.PathLike, jobs: list[dict]) -> list[dict | None]:
     return recs
 
 
-_CORE = None
+def _init_worker(counter, pin: bool, workers: int) -> None:
+    """Pool initializer (before JAX starts): pinned, this worker gets its own core and single-threaded XLA;
+    else its share of the cores as host devices (`config.use_host_devices`). Ctrl-C is the driver's."""
+    import signal
 
+    from .config import enable_compilation_cache, use_host_devices
 
-def _init_worker(counter, pin: bool) -> None:
-    """Pool initializer: pin this worker to its own core, XLA single-threaded (before jax starts)."""
-    global _CORE
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     with counter.get_lock():
         i = counter.value
         counter.value += 1
+    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count()))
     if pin and hasattr(os, "sched_setaffinity"):
-        cores = sorted(os.sched_getaffinity(0))
-        _CORE = cores[i % len(cores)]
-        os.sched_setaffinity(0, {_CORE})
+        os.sched_setaffinity(0, {cores[i % len(cores)]})
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false"
                                    " intra_op_parallelism_threads=1").strip()
-    from .config import enable_compilation_cache
-
+    else:
+        use_host_devices(None if os.environ.get("MAGIJAX_HOST_DEVICES") else max(1, len(cores) // workers))
     enable_compilation_cache()
 
 
@@ -193,7 +199,7 @@ def _local_results(batches, workers: int, pin: bool):
     ctx = multiprocessing.get_context("spawn")
     counter = ctx.Value("i", 0)
     pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
-                                  initargs=(counter, pin))
+                                  initargs=(counter, pin, workers))
     complete = False
     try:
         futures = [pool.submit(run_batch, b) for b in batches]
@@ -217,7 +223,7 @@ def _ray_results(batches, address: str, cpus_per_task: float):
     if not ray.is_initialized():
         ray.init(address=None if address == "local" else address, log_to_driver=False)
     task = ray.remote(num_cpus=cpus_per_task)(run_batch)
-    refs = [task.remote(b) for b in batches]
+    refs = [task.remote(b, max(1, int(cpus_per_task))) for b in batches]
     try:
         while refs:
             done, refs = ray.wait(refs, num_returns=1)

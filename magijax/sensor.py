@@ -60,23 +60,49 @@ def _camera_directions(cam: Camera) -> np.ndarray:
     return _pixel_directions(cam.height, cam.width, float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy))
 
 
-def cast(scene: Scene, cam: Camera, c2w) -> tuple[np.ndarray, np.ndarray]:
-    """Cast one ray per pixel for each pose, all poses in one embree call.
+def cast_views(scene: Scene, cams, c2w) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Cast one ray per pixel of every camera in ``cams`` for each pose, all in one embree call.
 
     Args:
-      c2w: ``[B, 4, 4]`` poses.
-    Returns:
-      ``depth: [B, H, W]`` float64 z-depth (inf where nothing is hit) and ``tri: [B, H, W]`` hit face index
-      (-1 where nothing is hit).
+      cams: a sequence of `Camera`; c2w: ``[B, 4, 4]`` poses.
+    Returns: per camera, ``depth: [B, H, W]`` float64 z-depth (inf where nothing is hit) and ``tri: [B, H, W]``
+      hit face index (-1 where nothing is hit).
     """
-    dirs_cam = _camera_directions(cam)  # z = 1
     rot, origin = c2w[:, :3, :3], c2w[:, :3, 3]
-    dirs = np.matmul(dirs_cam[None], np.swapaxes(rot, 1, 2)).reshape(-1, 3)  # matmul: einsum is 5x slower
-    origins = np.repeat(origin, len(dirs_cam), axis=0)
-    t, tri, _ = cast_rays(scene.intersector, origins, dirs)
+    dirs, origins, sizes = [], [], []
+    for cam in cams:
+        dirs_cam = _camera_directions(cam)  # z = 1
+        dirs.append(np.matmul(dirs_cam[None], np.swapaxes(rot, 1, 2)).reshape(-1, 3))  # matmul: einsum is 5x slower
+        origins.append(np.repeat(origin, len(dirs_cam), axis=0))
+        sizes.append(len(c2w) * len(dirs_cam))
+    t, tri, _ = cast_rays(scene.intersector, np.concatenate(origins), np.concatenate(dirs))
     depth = np.where(t > 0, t, np.inf)  # dirs have unit camera-z, so the ray parameter is the z-depth
-    shape = (len(c2w), cam.height, cam.width)
-    return depth.reshape(shape), tri.reshape(shape)
+    out, at = [], 0
+    for cam, n in zip(cams, sizes):
+        shape = (len(c2w), cam.height, cam.width)
+        out.append((depth[at:at + n].reshape(shape), tri[at:at + n].reshape(shape)))
+        at += n
+    return out
+
+
+def cast(scene: Scene, cam: Camera, c2w) -> tuple[np.ndarray, np.ndarray]:
+    """`cast_views` of one camera: ``depth [B, H, W]`` (inf = no hit) and ``tri [B, H, W]`` (-1 = no hit)."""
+    return cast_views(scene, [cam], c2w)[0]
+
+
+def _sensor_depth(depth: np.ndarray, max_range: float) -> tuple[np.ndarray, np.ndarray]:
+    """(float32 depth with 0 where nothing is hit within ``max_range``, the kept mask)."""
+    keep = np.isfinite(depth) & (depth <= max_range)
+    return np.where(keep, depth, 0.0).astype(np.float32), keep
+
+
+def capture_depths(scene: Scene, cams, c2w, max_range: float | None = None) -> list[np.ndarray]:
+    """`capture_depth` of several cameras at the same poses, in one embree call: per camera ``[B, H, W]``
+    float32 (or ``[H, W]`` for one ``[4, 4]`` pose), 0 = no hit."""
+    poses, single = _as_poses(c2w)
+    max_range = DEFAULT_MAX_RANGE_FRACTION * scene.scale if max_range is None else max_range
+    out = [_sensor_depth(d, max_range)[0] for d, _ in cast_views(scene, cams, poses)]
+    return [d[0] for d in out] if single else out
 
 
 def capture_depth(scene: Scene, cam: Camera, c2w, max_range: float | None = None,
@@ -98,8 +124,7 @@ def capture_depth(scene: Scene, cam: Camera, c2w, max_range: float | None = None
     if max_range is None:
         max_range = DEFAULT_MAX_RANGE_FRACTION * scene.scale
     depth, tri = cast(scene, cam, poses)
-    keep = np.isfinite(depth) & (depth <= max_range)
-    out = np.where(keep, depth, 0.0).astype(np.float32)
+    out, keep = _sensor_depth(depth, max_range)
     if not return_rgb:
         return out[0] if single else out
     dirs_cam = _camera_directions(cam).reshape(cam.height, cam.width, 3)

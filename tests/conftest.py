@@ -17,6 +17,11 @@ if not os.environ.get("MAGIJAX_COMPILE_CACHE"):
     atexit.register(shutil.rmtree, os.environ["MAGIJAX_COMPILE_CACHE"], ignore_errors=True)
 
 
+# one JAX device per process in the tests (the CLI and grid workers would split the CPU into one per core,
+# `config.use_host_devices`), so that every process a test compares runs the same compiled programs
+os.environ.setdefault("MAGIJAX_HOST_DEVICES", "1")
+
+
 def square_mesh(half: float = 50.0, z: float = 0.0) -> trimesh.Trimesh:
     """Two triangles spanning [-half, half]^2 at height z, normal +Z."""
     v = np.array([[-half, -half, z], [half, -half, z], [half, half, z], [-half, half, z]])

@@ -125,3 +125,16 @@ def test_segment_hits_mesh_against_a_plane():
     assert segment_hits_mesh(scene, start, end).tolist() == [True, False, False, False, False]
     assert segment_hits_mesh(scene, start, end, margin=0.6).tolist() == [True, True, False, False, False]
     assert segment_hits_mesh(scene, start[0], end[0]) is True
+
+
+def test_several_cameras_in_one_ray_cast_equal_each_alone(castle):
+    from magijax.camera import Camera
+    from magijax.sensor import capture_depths
+
+    big, small = Camera.from_fov(30, 50, 60.0), Camera.from_fov(12, 20, 45.0)
+    c2w = castle.start_c2w
+    d_big, d_small = capture_depths(castle, (big, small), c2w)
+    np.testing.assert_array_equal(d_big, capture_depth(castle, big, c2w))
+    np.testing.assert_array_equal(d_small, capture_depth(castle, small, c2w))
+    one = capture_depths(castle, (small,), c2w[2])[0]
+    assert one.shape == (12, 20) and np.array_equal(one, d_small[2]) and one.max() > 0
