@@ -31,3 +31,13 @@ def test_capture_writes_outputs_consistent_with_metrics(tmp_path, castle):
 def test_errors_are_reported_not_raised(capsys, tmp_path):
     assert main(["capture", "--scene", str(tmp_path / "missing.ply"), "--out", str(tmp_path)]) == 2
     assert "missing.ply" in capsys.readouterr().err
+
+
+def test_grid_refuses_bad_specs_with_one_line(capsys, tmp_path):
+    bad = tmp_path / "grid.json"
+    bad.write_text('{"scene": "castle_60m"}')
+    assert main(["grid", "--specs", str(bad), "--out", str(tmp_path / "g")]) == 2
+    assert "JSON list of episode specs" in capsys.readouterr().err
+    bad.write_text('[{"scene": "castle_60m", "n_beamz": 3}]')
+    assert main(["grid", "--specs", str(bad), "--out", str(tmp_path / "g"), "--preset", "tiny"]) == 2
+    assert "n_beamz" in capsys.readouterr().err
