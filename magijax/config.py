@@ -260,22 +260,26 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path:
 HOST_DEVICE_FLAG = "--xla_force_host_platform_device_count"
 
 
-def use_host_devices(n: int | None = None) -> int:
+def use_host_devices(n: int | None = None, replace: bool = False) -> int:
     """Split this machine's CPU into ``n`` JAX devices, so that `explore_batch` runs the shards of a batch in
     parallel (one per core) on a CPU: 1.7x more episode-steps per second on this 2-core machine
     (docs/batching.md). The numpyro ``set_host_device_count`` recipe: it sets ``XLA_FLAGS`` and only takes
     effect if called before JAX starts its CPU backend (the CLI and the experiment scripts call it first).
 
     ``n`` None: ``$MAGIJAX_HOST_DEVICES``, else the CPU cores this process may use. An ``XLA_FLAGS`` that
-    already sets the device count wins. Returns the count asked for. Episodes are reproducible for a given
-    device count; another count compiles the batch as another partitioned program, whose imagined gains
-    can differ in the last bit.
+    already sets the device count wins, unless ``replace`` (a grid worker setting its own share of the
+    cores over the count its parent process set). Returns the count asked for. Episodes are reproducible
+    for a given device count; another count compiles the batch as another partitioned program, whose
+    imagined gains can differ in the last bit.
     """
     if n is None:
         env = os.environ.get("MAGIJAX_HOST_DEVICES")
         n = int(env) if env else len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     n = max(1, int(n))
     flags = os.environ.get("XLA_FLAGS", "")
+    if replace:
+        flags = " ".join(f for f in flags.split() if not f.startswith(HOST_DEVICE_FLAG))
+        os.environ["XLA_FLAGS"] = flags
     if HOST_DEVICE_FLAG not in flags and n > 1:
         os.environ["XLA_FLAGS"] = f"{flags} {HOST_DEVICE_FLAG}={n}".strip()
     return n

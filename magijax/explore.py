@@ -71,8 +71,11 @@ class Episode:
       c2w: ``[steps + 1, 4, 4]`` executed poses.  actions: ``[steps]`` int (-1 = none valid).
       gains: ``[steps]`` imagined gain of each executed move as planned (0 for random / frontier).
       refused: ``[steps]`` bool, the simulator refused the move.  refusals: their count.
-      step_s, plan_s: ``[steps + 1]`` wall seconds of each whole step and of its decision.
-      compile_s: the first decision's wall time (compiles included, or cache loads).
+      step_s, plan_s: ``[steps + 1]`` wall seconds of each whole step and of its device call (observation
+        and decision; in a batch, the batch's step and the batch's call).
+      compile_s: the first device call's wall time (compiles included, or cache loads).
+      wall_s: the episode's wall time from its first step (in a batch, the batch's), setup excluded.
+      batch: episodes of its lockstep batch.  devices: JAX devices the batch was sharded over.
       config: the full resolved `ExploreConfig` (``preset`` and ``rules`` name where it came from).
       checkpoint: the learned backend's checkpoint (``path``, ``weights_sha256``); None for other backends.
       points: ``[M, 3]`` the reconstruction (every back-projected sensor point).

@@ -28,7 +28,12 @@ device call per step) in a worker:
   to this process, which writes them. Workers on other machines need magijax, its checkpoint and the scenes
   (bundled names, or the same paths / ``$MAGIJAX_SCENES``).
 
-Ctrl-C stops the grid after cancelling what has not started; finished episodes stay on disk.
+A failed batch is reported and the others go on (the grid then ends with an error naming how many
+failed; a rerun retries them). Ctrl-C stops the grid: batches not started are cancelled, batches in flight
+are stopped and their work is lost, finished episodes stay on disk. One driver per output folder: two
+drivers on one folder would both run its pending episodes. Each record carries ``devices``, the JAX device
+count it ran with; the fingerprint leaves it (and the code version) out, so a resume on another machine
+keeps the episodes done before.
 """
 
 from __future__ import annotations
@@ -42,6 +47,11 @@ import sys
 from pathlib import Path
 
 RESULTS = "episodes"
+
+
+class GridError(RuntimeError):
+    """Some batches of a grid failed (the finished episodes are kept)."""
+
 RUN_TIME_FIELDS = ("n_beams", "horizon", "replan_every", "safety_radii", "tolerance_radii", "n_samples")
 
 
@@ -66,7 +76,7 @@ def _scene_identity(scene: str, cache: dict) -> dict:
             side = path.with_suffix(".json")
             if side.is_file():
                 digest = hashlib.sha256((digest + _file_digest(side)).encode()).hexdigest()
-        cache[scene] = {"name": s.name, "mesh_sha256": digest}
+        cache[scene] = {"name": s.name, "mesh_sha256": digest, "starts": len(s.start_indices)}
     return cache[scene]
 
 
@@ -92,7 +102,11 @@ def resolve_jobs(specs: list[dict], steps: int, preset: str = "cpu", rules: str 
         if rules is not None:
             spec.setdefault("rules", rules)
         cfg, _ = episode_config(spec)
-        ident = _scene_identity(spec["scene"], scenes)
+        ident = dict(_scene_identity(spec["scene"], scenes))
+        if spec.get("start") is None:  # explore's default, explicit: the same episode has one name
+            spec["start"] = spec["seed"] % ident.pop("starts")
+        else:
+            ident.pop("starts")
         checkpoint = None
         if cfg.occupancy == "learned":
             weights = weights or read_checkpoint_info(default_checkpoint())["weights_sha256"]
@@ -100,8 +114,7 @@ def resolve_jobs(specs: list[dict], steps: int, preset: str = "cpu", rules: str 
         decided = {"scene": ident, "policy": spec["policy"], "seed": spec["seed"], "start": spec.get("start"),
                    "steps": int(steps), "config": cfg.to_dict(), "checkpoint_sha256": checkpoint}
         fp = hashlib.sha256(json.dumps(decided, sort_keys=True).encode()).hexdigest()
-        start = "auto" if spec.get("start") is None else spec["start"]
-        name = f"{ident['name']}/{spec['policy']}_seed{spec['seed']}_start{start}_{fp[:12]}.json"
+        name = f"{ident['name']}/{spec['policy']}_seed{spec['seed']}_start{spec['start']}_{fp[:12]}.json"
         unknown = set(spec) - set(SPEC_KEYS) - set(cfg.to_dict())
         assert not unknown, unknown  # episode_config has refused them
         jobs.append({"spec": spec, "config": cfg.to_dict(), "fingerprint": fp, "name": name, "steps": int(steps)})
@@ -132,10 +145,12 @@ def run_batch(jobs: list[dict], host_devices: int | None = None) -> list[dict]:
     """The unit of work of a grid (a local process's task or a Ray task): one `explore_batch` of the jobs;
     returns each episode's record (metrics.json content, ``fingerprint``, ``spec``). ``host_devices``: split
     the CPU into that many devices first (`config.use_host_devices`; no effect once JAX has started)."""
-    if host_devices:
-        from .config import use_host_devices
+    if host_devices:  # a Ray task: its worker process may not have started JAX yet
+        from .config import enable_compilation_cache, use_host_devices
 
-        use_host_devices(host_devices)
+        env = os.environ.get("MAGIJAX_HOST_DEVICES")
+        use_host_devices(int(env) if env else host_devices, replace=True)
+        enable_compilation_cache()
     from .explore import explore_batch
 
     steps = {j["steps"] for j in jobs}
@@ -156,7 +171,10 @@ def write_atomic(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file in the same folder and a rename."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
     os.replace(tmp, path)
 
 
@@ -166,7 +184,13 @@ def load_records(out: str | os.PathLike, jobs: list[dict]) -> list[dict | None]:
     recs = []
     for j in jobs:
         f = root / j["name"]
-        rec = json.loads(f.read_text()) if f.is_file() else None
+        rec = None
+        if f.is_file():
+            try:
+                rec = json.loads(f.read_text())
+            except (json.JSONDecodeError, UnicodeDecodeError):
+                print(f"{f}: damaged result file, the episode runs again", file=sys.stderr)
+                f.unlink()
         if rec is not None and rec.get("fingerprint") != j["fingerprint"]:
             raise ValueError(f"{f} holds another episode (fingerprint {rec.get('fingerprint')}); remove it")
         recs.append(rec)
@@ -187,10 +211,12 @@ def _init_worker(counter, pin: bool, workers: int) -> None:
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count()))
     if pin and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {cores[i % len(cores)]})
+        use_host_devices(1, replace=True)
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false"
                                    " intra_op_parallelism_threads=1").strip()
-    else:
-        use_host_devices(None if os.environ.get("MAGIJAX_HOST_DEVICES") else max(1, len(cores) // workers))
+    else:  # the parent's count (the CLI sets one per core) is not this worker's share
+        use_host_devices(None if os.environ.get("MAGIJAX_HOST_DEVICES") else max(1, len(cores) // workers),
+                         replace=True)
     enable_compilation_cache()
 
 
@@ -202,9 +228,10 @@ def _local_results(batches, workers: int, pin: bool):
                                   initargs=(counter, pin, workers))
     complete = False
     try:
-        futures = [pool.submit(run_batch, b) for b in batches]
+        futures = {pool.submit(run_batch, b): b for b in batches}
         for f in cf.as_completed(futures):
-            yield f.result()
+            err = f.exception()
+            yield futures[f], (err if err is not None else f.result())
         complete = True
     finally:
         # interrupted: do not wait for the batches in flight (the executor offers no public way to stop them)
@@ -223,11 +250,16 @@ def _ray_results(batches, address: str, cpus_per_task: float):
     if not ray.is_initialized():
         ray.init(address=None if address == "local" else address, log_to_driver=False)
     task = ray.remote(num_cpus=cpus_per_task)(run_batch)
-    refs = [task.remote(b, max(1, int(cpus_per_task))) for b in batches]
+    batch_of = {task.remote(b, max(1, int(cpus_per_task))): i for i, b in enumerate(batches)}
+    refs = list(batch_of)
     try:
         while refs:
             done, refs = ray.wait(refs, num_returns=1)
-            yield ray.get(done[0])
+            try:
+                out = ray.get(done[0])
+            except Exception as e:  # a failed task (RayTaskError, a lost worker): the others go on
+                out = e
+            yield batches[batch_of[done[0]]], out
     finally:
         for r in refs:
             ray.cancel(r, force=True)
@@ -261,8 +293,14 @@ def run_grid(specs: list[dict], out: str | os.PathLike, *, steps: int = 100, pre
     finished = 0
     results = _ray_results(batches, ray, cpus_per_task) if ray else _local_results(batches, workers, pin)
     by_fp = {j["fingerprint"]: j for j in todo}
+    failed = []
     try:
-        for recs in results:
+        for batch, recs in results:
+            if isinstance(recs, BaseException):
+                failed.append(batch)
+                print(f"\na batch of {len(batch)} episodes failed ({type(recs).__name__}: {recs}); the other "
+                      f"batches go on", file=sys.stderr, flush=True)
+                continue
             for rec in recs:
                 write_atomic(root / by_fp[rec["fingerprint"]]["name"], json.dumps(rec))
                 finished += 1
@@ -279,6 +317,9 @@ def run_grid(specs: list[dict], out: str | os.PathLike, *, steps: int = 100, pre
         results.close()
     if bar is not None:
         bar.close()
+    if failed:
+        raise GridError(f"{len(failed)} of {len(batches)} batches failed ({sum(map(len, failed))} episodes; "
+                           f"messages above); finished episodes are kept in {root}/, rerun to retry the others")
     return load_records(out, jobs)
 
 
@@ -303,3 +344,6 @@ def run_grid_from(args, specs: list[dict]) -> list[dict]:
                         workers=args.workers, pin=args.pin, ray=args.ray, cpus_per_task=args.cpus_per_task)
     except KeyboardInterrupt:
         raise SystemExit(130) from None
+    except GridError as e:
+        print(f"magijax: error: {e}", file=sys.stderr)
+        raise SystemExit(1) from None

@@ -59,12 +59,13 @@ def test_padding_keeps_two_episodes_per_device():
 SHARDED = textwrap.dedent("""
     import json, sys
     import jax
-    from magijax.explore import explore_batch
+    from magijax.explore import explore, explore_batch
     assert jax.local_device_count() == 2
     specs = [dict(scene="castle_60m", seed=s, n_beams=2, horizon=2, occupancy="oracle") for s in range(3)]
     a = explore_batch(specs, steps=3, preset="tiny")                                # 3 episodes on 2 devices
     b = explore_batch(specs, steps=3, preset="tiny", devices=jax.local_devices()[:1])
-    print(json.dumps([[e.coverage.tolist(), e.c2w.tolist(), e.gains.tolist()] for e in a + b]))
+    c = explore(**specs[1], steps=3, preset="tiny")                                 # alone, on 2 devices
+    print(json.dumps([[e.coverage.tolist(), e.c2w.tolist(), e.gains.tolist()] for e in a + b + [c]]))
 """)
 
 
@@ -73,7 +74,8 @@ def test_sharded_over_two_devices_equals_one_device():
     out = subprocess.run([sys.executable, "-c", SHARDED], env=env, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     eps = json.loads(out.stdout.strip().splitlines()[-1])
-    for a, b in zip(eps[:3], eps[3:]):
+    assert eps[6] == eps[1]  # with two devices too, an episode alone is the same episode in a batch
+    for a, b in zip(eps[:3], eps[3:6]):
         assert a[:2] == b[:2]  # coverage and poses bit for bit
         # XLA compiles the partitioned program on its own: imagined gains may differ in the last bit
         np.testing.assert_allclose(a[2], b[2], rtol=1e-6)
@@ -128,3 +130,26 @@ def test_killed_grid_resumes_to_the_same_results(tmp_path):
     resumed = run_grid(GRID, out, steps=3, preset="tiny", batch_size=1, progress=False)
     for a, b in zip(reference, resumed):
         same_episode({k: v for k, v in a.items() if k != "load_avg"}, {k: v for k, v in b.items() if k != "load_avg"})
+    # a damaged result file (a crash of the file system, not of the grid) is run again, not fatal
+    files = sorted((out / "episodes").rglob("*.json"))
+    files[0].write_text('{"auc": 0.')
+    again = run_grid(GRID, out, steps=3, preset="tiny", batch_size=1, progress=False)
+    assert [r["coverage"] for r in again] == [r["coverage"] for r in reference]
+
+
+def test_ctrl_c_stops_a_grid_with_one_line_and_it_resumes(tmp_path):
+    specs = tmp_path / "grid.json"
+    specs.write_text(json.dumps(GRID))
+    out = tmp_path / "grid"
+    cmd = [sys.executable, "-m", "magijax.cli", "grid", "--specs", str(specs), "--out", str(out), "--steps", "3",
+           "--preset", "tiny", "--batch-size", "1"]
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 300
+    while time.time() < deadline and not list((out / "episodes").rglob("*.json")) and proc.poll() is None:
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C sends to the terminal's process group
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and "Traceback" not in err, err[-2000:]
+    assert "interrupted:" in err and "rerun the same command to resume" in err
+    done = run_grid(GRID, out, steps=3, preset="tiny", batch_size=1, progress=False)
+    assert all(r is not None for r in done) and [r["spec"]["seed"] for r in done] == [0, 1, 0]
