@@ -12,6 +12,7 @@ Two measurements, each in fresh processes with a cold persistent compilation cac
    episodes one by one, each its own ``magijax explore`` process (as a grid ran before batching): wall time
    of the whole grid from outside, compile included; the ratio is the speed-up.
 
+``--grid-only`` skips the throughput sweep (e.g. ``--grid-only --steps 100`` for 100-step episodes).
 ``--host-devices N``: JAX CPU devices per process (`config.use_host_devices`; default: the cores, as the CLI
 does), so a batch's shards run in parallel. ``--quick`` uses the tiny preset and B = 1, 2, 4 (a smoke run, no figures). Prints Markdown tables.
 """
@@ -74,6 +75,7 @@ def main():
     ap.add_argument("--steps", type=int, default=10, help="steps of each grid episode (default 10)")
     ap.add_argument("--sweep-steps", type=int, default=5, help="steps of the throughput sweep (default 5)")
     ap.add_argument("--json", default=None, help="also write the figures here")
+    ap.add_argument("--grid-only", action="store_true", help="only the grid comparison (e.g. with --steps 100)")
     ap.add_argument("--host-devices", type=int, default=None,
                     help="JAX CPU devices per process (config.use_host_devices; default: the cores)")
     args = ap.parse_args()
@@ -89,6 +91,14 @@ def main():
             f"{devices} host device(s) per process, load {os.getloadavg()[0]:.2f} at start, {time.strftime('%Y-%m-%d')}")
     print(head, flush=True)
     results = {"machine": head, "sweep": [], "grid": {}}
+    if not args.grid_only:
+        sweep(results, sizes, sweep_steps, preset, devices)
+    grid_run(results, steps, preset, devices)
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=1))
+
+
+def sweep(results, sizes, sweep_steps, preset, devices) -> None:
     print(f"\nThroughput ({sweep_steps} steps per episode, one lockstep batch per process):\n")
     print("| B | first step (compile) s | episode-steps / s after it | peak RSS MB | per episode MB |")
     print("|---|---|---|---|---|")
@@ -105,6 +115,9 @@ def main():
     marginal = (hi["maxrss_mb"] - lo["maxrss_mb"]) / (hi["B"] - lo["B"])
     results["marginal_mb_per_episode"] = marginal
     print(f"\nmarginal memory of one more episode in a batch: {marginal:.0f} MB")
+
+
+def grid_run(results, steps, preset, devices) -> None:
 
     grid = [dict(scene="castle_60m", policy="magician", seed=0, n_beams=nb, horizon=nd) for nb, nd in GRID]
     print(f"\n{len(grid)}-episode (N_b, N_d) grid, {steps} steps each, compile included:\n", flush=True)
@@ -134,8 +147,6 @@ def main():
     print(f"| one batch of {len(grid)}, one process | {batched['process_s']:.0f} | {batched['compile_s']:.0f} (once) |")
     print(f"\nspeed-up {total / batched['process_s']:.2f}x; final coverages equal: {same}; "
           f"load {os.getloadavg()[0]:.2f} at the end")
-    if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=1))
 
 
 if __name__ == "__main__":

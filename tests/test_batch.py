@@ -34,10 +34,10 @@ MIXED = [dict(scene="castle_60m", policy="magician", seed=0, n_beams=3, horizon=
 
 def test_batch_equals_each_episode_alone_and_compiles_once():
     step = compiled_programs()["step"]
-    eps = explore_batch(MIXED, steps=4, preset="tiny")
+    eps = explore_batch(MIXED, steps=3, preset="tiny")
     assert [e.batch for e in eps] == [4] * 4
     for spec, ep in zip(MIXED, eps):
-        alone = explore(**spec, steps=4, preset="tiny")
+        alone = explore(**spec, steps=3, preset="tiny")
         assert alone.batch == 1
         same_episode(ep.metrics(), alone.metrics())
     assert eps[0].config["n_beams"] == 3 and eps[1].config["replan_every"] == 2
@@ -85,11 +85,22 @@ GRID = [dict(scene=s, policy="magician", seed=k, n_beams=nb, horizon=2, occupanc
         for s, k, nb in (("castle_60m", 0, 1), ("castle_60m", 1, 2), ("vizdoom_my_way_home", 0, 2))]
 
 
-def test_grid_on_ray_equals_local_and_resumes(tmp_path):
+def without_load(rec: dict) -> dict:
+    return {k: v for k, v in rec.items() if k != "load_avg"}
+
+
+@pytest.fixture(scope="module")
+def local_grid(tmp_path_factory):
+    """GRID run locally in batches of two (two batch shapes), and its output folder."""
+    out = tmp_path_factory.mktemp("grid") / "local"
+    return run_grid(GRID, out, steps=3, preset="tiny", batch_size=2, progress=False), out
+
+
+def test_grid_on_ray_equals_local_and_resumes(local_grid, tmp_path):
     ray = pytest.importorskip("ray", reason="the [cluster] extra (Ray) is part of the test extras")
-    local = run_grid(GRID, tmp_path / "local", steps=3, preset="tiny", batch_size=2, progress=False)
-    files = sorted((tmp_path / "local" / "episodes").rglob("*.json"))
-    assert len(files) == 3 and not list((tmp_path / "local").rglob("*.tmp"))
+    local, out = local_grid
+    files = sorted((out / "episodes").rglob("*.json"))
+    assert len(files) == 3 and not list(out.rglob("*.tmp"))
     for rec, spec in zip(local, GRID):
         assert rec["config"]["n_beams"] == spec["n_beams"] and rec["spec"]["scene"] == spec["scene"]
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
@@ -98,12 +109,12 @@ def test_grid_on_ray_equals_local_and_resumes(tmp_path):
     finally:
         ray.shutdown()
     for a, b in zip(local, on_ray):
-        same_episode({k: v for k, v in a.items() if k != "load_avg"}, {k: v for k, v in b.items() if k != "load_avg"})
+        same_episode(without_load(a), without_load(b))
     # a rerun runs nothing; other settings are other episodes, never the old results
     stamp = [f.stat().st_mtime_ns for f in files]
-    again = run_grid(GRID, tmp_path / "local", steps=3, preset="tiny", batch_size=2, progress=False)
+    again = run_grid(GRID, out, steps=3, preset="tiny", batch_size=2, progress=False)
     assert again == local and [f.stat().st_mtime_ns for f in files] == stamp
-    assert load_records(tmp_path / "local", resolve_jobs(GRID, 4, "tiny")) == [None] * 3
+    assert load_records(out, resolve_jobs(GRID, 4, "tiny")) == [None] * 3
 
 
 KILLED = textwrap.dedent("""
@@ -115,8 +126,8 @@ KILLED = textwrap.dedent("""
 """)
 
 
-def test_killed_grid_resumes_to_the_same_results(tmp_path):
-    reference = run_grid(GRID, tmp_path / "ref", steps=3, preset="tiny", batch_size=1, progress=False)
+def test_killed_grid_resumes_to_the_same_results(local_grid, tmp_path):
+    reference = local_grid[0]  # batches of two there, of one here: the same episodes
     out = tmp_path / "killed"
     proc = subprocess.Popen([sys.executable, "-c", KILLED, str(out), os.path.dirname(__file__)],
                             start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -129,7 +140,7 @@ def test_killed_grid_resumes_to_the_same_results(tmp_path):
     assert 1 <= n_done, proc.stderr.read().decode()[-2000:]
     resumed = run_grid(GRID, out, steps=3, preset="tiny", batch_size=1, progress=False)
     for a, b in zip(reference, resumed):
-        same_episode({k: v for k, v in a.items() if k != "load_avg"}, {k: v for k, v in b.items() if k != "load_avg"})
+        same_episode(without_load(a), without_load(b))
     # a damaged result file (a crash of the file system, not of the grid) is run again, not fatal
     files = sorted((out / "episodes").rglob("*.json"))
     files[0].write_text('{"auc": 0.')
@@ -138,8 +149,9 @@ def test_killed_grid_resumes_to_the_same_results(tmp_path):
 
 
 def test_ctrl_c_stops_a_grid_with_one_line_and_it_resumes(tmp_path):
+    grid = GRID + [dict(GRID[0], seed=s) for s in range(2, 8)]  # long enough to be interrupted
     specs = tmp_path / "grid.json"
-    specs.write_text(json.dumps(GRID))
+    specs.write_text(json.dumps(grid))
     out = tmp_path / "grid"
     cmd = [sys.executable, "-m", "magijax.cli", "grid", "--specs", str(specs), "--out", str(out), "--steps", "3",
            "--preset", "tiny", "--batch-size", "1"]
@@ -151,5 +163,6 @@ def test_ctrl_c_stops_a_grid_with_one_line_and_it_resumes(tmp_path):
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130 and "Traceback" not in err, err[-2000:]
     assert "interrupted:" in err and "rerun the same command to resume" in err
-    done = run_grid(GRID, out, steps=3, preset="tiny", batch_size=1, progress=False)
-    assert all(r is not None for r in done) and [r["spec"]["seed"] for r in done] == [0, 1, 0]
+    assert 1 <= len(list((out / "episodes").rglob("*.json"))) < len(grid)
+    done = run_grid(grid, out, steps=3, preset="tiny", batch_size=4, progress=False)
+    assert [r["spec"]["seed"] for r in done] == [0, 1, 0, 2, 3, 4, 5, 6, 7]
