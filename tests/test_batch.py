@@ -155,7 +155,9 @@ def test_ctrl_c_stops_a_grid_with_one_line_and_it_resumes(tmp_path):
     out = tmp_path / "grid"
     cmd = [sys.executable, "-m", "magijax.cli", "grid", "--specs", str(specs), "--out", str(out), "--steps", "3",
            "--preset", "tiny", "--batch-size", "1"]
-    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # a shell's background job (CI) starts with SIGINT ignored, which the child would inherit
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 300
     while time.time() < deadline and not list((out / "episodes").rglob("*.json")) and proc.poll() is None:
         time.sleep(0.2)
