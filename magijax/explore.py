@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from pathlib import Path
 from typing import Any
 
 import jax
@@ -320,9 +319,17 @@ class _Setup:
         return st, tree, shapes, self.cam_sensor
 
 
+def _learned_backend() -> tuple:
+    """(backend, params, checkpoint record) of the shipped learned model, loaded and verified once."""
+    path = default_checkpoint()
+    backend, params = load_backend("learned", path)
+    return backend, params, {"path": str(path), "weights_sha256": read_checkpoint_info(path)["weights_sha256"]}
+
+
 def _setup(scene: Scene, cfg: ExploreConfig, policy: str, seed: int, start: int | None = None,
-           preset: str = "cpu") -> _Setup:
-    """Everything an episode needs before its first step: cameras, proxies, backend, initial agent."""
+           preset: str = "cpu", learned: tuple | None = None) -> _Setup:
+    """Everything an episode needs before its first step: cameras, proxies, backend, initial agent.
+    ``learned``: `_learned_backend` when the caller has loaded it already (one load per batch)."""
     check_policy(policy)
     seed = int(seed)
     if not 0 <= seed < 2**31:
@@ -337,7 +344,11 @@ def _setup(scene: Scene, cfg: ExploreConfig, policy: str, seed: int, start: int 
     unit = float(np.median(radii))
     planning = policy in PLANNING_POLICIES
     nb, nh, nf = (1, 1, 1) if policy == "greedy" else (cfg.n_beams, cfg.horizon, cfg.replan_every)
-    backend, params = load_backend(cfg.occupancy, scene=scene, proxies=proxies)
+    checkpoint = None
+    if cfg.occupancy == "learned":
+        backend, params, checkpoint = learned or _learned_backend()
+    else:
+        backend, params = load_backend(cfg.occupancy, scene=scene, proxies=proxies)
     rules = imagine.ImagineConfig(backend=backend, online_lr=cfg.online_lr if cfg.occupancy == "learned" else 0.0,
                                   online_samples=cfg.online_samples, budget=cfg.occupancy_budget,
                                   trust_carving=cfg.trust_carving, fog=cfg.fog,
@@ -361,10 +372,6 @@ def _setup(scene: Scene, cfg: ExploreConfig, policy: str, seed: int, start: int 
                   queue=jnp.zeros(nh if planning else 1, jnp.int32), queue_gain=jnp.zeros(nh if planning else 1),
                   queue_len=jnp.int32(0), queue_pos=jnp.int32(0), pending=pose, moving=jnp.zeros((), bool),
                   move=jnp.zeros((2, 3), jnp.float32))
-    checkpoint = None
-    if cfg.occupancy == "learned":
-        path = default_checkpoint()
-        checkpoint = {"path": str(path), "weights_sha256": read_checkpoint_info(path)["weights_sha256"]}
     tracker = CoverageTracker.for_scene(scene, n=cfg.n_samples, seed=seed)
     return _Setup(scene=scene, policy=policy, seed=seed, start=k_start, cfg=cfg, preset=preset,
                   checkpoint=checkpoint, statics=statics, task=task, agent=agent, cam_sensor=cam_sensor,
@@ -532,8 +539,11 @@ def explore_batch(specs: list[dict], steps: int = 100, preset: str = "cpu", *, r
     mesh = batch_mesh(devices)
     loaded: dict = {}
     setups = []
+    learned = None
     for spec in specs:
         cfg, label = episode_config(spec, preset, rules, config)
+        if cfg.occupancy == "learned" and learned is None:
+            learned = _learned_backend()
         scene = spec.get("scene", "castle_60m")
         if not isinstance(scene, Scene):
             key = str(scene)
@@ -541,7 +551,7 @@ def explore_batch(specs: list[dict], steps: int = 100, preset: str = "cpu", *, r
                 loaded[key] = load_scene(scene)
             scene = loaded[key]
         setups.append(_setup(scene, cfg, spec.get("policy", "magician"), spec.get("seed", 0), spec.get("start"),
-                             label))
+                             label, learned))
     groups: dict = {}
     for i, s in enumerate(setups):
         groups.setdefault(s.group_key(), []).append(i)
@@ -580,9 +590,6 @@ def explore(scene: Scene | str, policy: str = "magician", steps: int = 100, seed
         override both (`config.resolve`).
       progress: show a progress bar.  keep_frames: keep shaded RGB + depth of the sensor in ``ep.frames``.
     """
-    check_policy(policy)
-    if isinstance(scene, (str, Path)):
-        scene = load_scene(scene)
     spec = dict(scene=scene, policy=policy, seed=seed, start=start, **overrides)
     return explore_batch([spec], steps, preset, rules=rules, config=config, progress=progress,
                          keep_frames=keep_frames)[0]
