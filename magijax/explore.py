@@ -161,6 +161,24 @@ class Task:
     active: jax.Array     # False for the padding episodes of a batch (they compute nothing)
 
 
+# ExploreConfig fields that are run-time values of a batch (in `Task`) or host-only (the coverage samples):
+# episodes that differ only in these can share a lockstep batch
+RUN_TIME_FIELDS = ("n_beams", "horizon", "replan_every", "safety_radii", "tolerance_radii", "n_samples")
+
+
+def decision_kind(policy: str) -> str:
+    """The compiled decision a policy runs: "plan" (magician and greedy share it), "random" or "frontier"."""
+    return "plan" if policy in PLANNING_POLICIES else policy
+
+
+def batch_key(policy: str, config: dict) -> tuple:
+    """Episodes (policy, resolved config as a dict) with equal keys can share a lockstep batch: the same
+    decision kind and every setting but `RUN_TIME_FIELDS` (a cheap test before `_setup`; `explore_batch`
+    groups set-up episodes by the shapes they actually have)."""
+    return (decision_kind(policy),) + tuple(sorted((k, repr(v)) for k, v in config.items()
+                                                   if k not in RUN_TIME_FIELDS))
+
+
 @dataclasses.dataclass(frozen=True)
 class _Statics:
     """What the compiled step is specialised on (hashable): the decision kind ("plan" for magician and
@@ -353,7 +371,7 @@ def _setup(scene: Scene, cfg: ExploreConfig, policy: str, seed: int, start: int 
                                   online_samples=cfg.online_samples, budget=cfg.occupancy_budget,
                                   trust_carving=cfg.trust_carving, fog=cfg.fog,
                                   fade_seen_through=cfg.fade_seen_through, mark_sensor_depth=cfg.mark_sensor_depth)
-    statics = _Statics(kind="plan" if planning else policy, cam=cam_plan, rules=rules,
+    statics = _Statics(kind=decision_kind(policy), cam=cam_plan, rules=rules,
                        max_beams=nb if planning else 1, max_horizon=nh if planning else 1, mode=cfg.mode)
     neighbours = proxy_neighbours(proxies) if policy == "frontier" else np.zeros((len(proxies), 1), np.int32)
     space = scene_action_space(scene)

@@ -16,7 +16,7 @@ full resolved config, the learned checkpoint's weights digest). Its result is
 file. A rerun of the same grid skips every episode whose file exists and runs the others; a grid with other
 settings has other fingerprints, so it never mistakes old results for its own.
 
-Pending episodes are sorted so that episodes that share a compiled step are together (`batch_key`), then cut
+Pending episodes are sorted so that episodes that share a compiled step are together (`explore.batch_key`), then cut
 into batches of at most ``batch_size``; each batch is one `explore_batch` call (one lockstep batch, one
 device call per step) in a worker:
 
@@ -52,8 +52,6 @@ RESULTS = "episodes"
 class GridError(RuntimeError):
     """Some batches of a grid failed (the finished episodes are kept)."""
 
-RUN_TIME_FIELDS = ("n_beams", "horizon", "replan_every", "safety_radii", "tolerance_radii", "n_samples")
-
 
 def _file_digest(path: Path) -> str:
     h = hashlib.sha256()
@@ -83,7 +81,7 @@ def _scene_identity(scene: str, cache: dict) -> dict:
 def resolve_jobs(specs: list[dict], steps: int, preset: str = "cpu", rules: str | None = None) -> list[dict]:
     """The grid's episodes, each a JSON-able job: ``spec`` (what `explore_batch` runs), ``config`` (the
     resolved `ExploreConfig` as a dict), ``fingerprint`` and ``name`` (its result file, relative)."""
-    from .explore import SPEC_KEYS, episode_config
+    from .explore import episode_config
     from .occupancy.backends import default_checkpoint
     from .occupancy.model import read_checkpoint_info
     from .policies import check_policy
@@ -111,33 +109,24 @@ def resolve_jobs(specs: list[dict], steps: int, preset: str = "cpu", rules: str 
         if cfg.occupancy == "learned":
             weights = weights or read_checkpoint_info(default_checkpoint())["weights_sha256"]
             checkpoint = weights
-        decided = {"scene": ident, "policy": spec["policy"], "seed": spec["seed"], "start": spec.get("start"),
+        decided = {"scene": ident, "policy": spec["policy"], "seed": spec["seed"], "start": spec["start"],
                    "steps": int(steps), "config": cfg.to_dict(), "checkpoint_sha256": checkpoint}
         fp = hashlib.sha256(json.dumps(decided, sort_keys=True).encode()).hexdigest()
         name = f"{ident['name']}/{spec['policy']}_seed{spec['seed']}_start{spec['start']}_{fp[:12]}.json"
-        unknown = set(spec) - set(SPEC_KEYS) - set(cfg.to_dict())
-        assert not unknown, unknown  # episode_config has refused them
         jobs.append({"spec": spec, "config": cfg.to_dict(), "fingerprint": fp, "name": name, "steps": int(steps)})
     return jobs
 
 
-def batch_key(job: dict) -> tuple:
-    """Jobs with equal keys can share a lockstep batch: the same decision kind and the same settings apart
-    from the run-time ones (`RUN_TIME_FIELDS`: N_b, N_d, N_f, ...)."""
-    from .policies import PLANNING_POLICIES
-
-    policy = job["spec"]["policy"]
-    kind = "plan" if policy in PLANNING_POLICIES else policy
-    return (kind,) + tuple(sorted((k, repr(v)) for k, v in job["config"].items() if k not in RUN_TIME_FIELDS))
-
-
 def make_batches(jobs: list[dict], batch_size: int) -> list[list[dict]]:
-    """Pending jobs in batches of at most ``batch_size``, each of one `batch_key` (order kept within a key)."""
+    """Pending jobs in batches of at most ``batch_size``, each of one `explore.batch_key` (order kept within
+    a key)."""
+    from .explore import batch_key
+
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     by_key: dict = {}
     for j in jobs:
-        by_key.setdefault(batch_key(j), []).append(j)
+        by_key.setdefault(batch_key(j["spec"]["policy"], j["config"]), []).append(j)
     return [group[i:i + batch_size] for group in by_key.values() for i in range(0, len(group), batch_size)]
 
 
