@@ -132,10 +132,10 @@ def grid_run(results, steps, preset, devices) -> None:
                    "--quiet", "--out", str(Path(outs) / f"{nb}_{nd}")]
             t = time.perf_counter()
             subprocess.run(cmd, env=env, check=True, capture_output=True)
-            one_by_one.append(time.perf_counter() - t)
+            process_s = time.perf_counter() - t
             m = json.loads((Path(outs) / f"{nb}_{nd}" / "metrics.json").read_text())
-            one_by_one[-1] = {"process_s": one_by_one[-1], "compile_s": m["compile_s"],
-                              "final_coverage": m["final_coverage"]}
+            one_by_one.append({"process_s": process_s, "compile_s": m["compile_s"],
+                               "final_coverage": m["final_coverage"]})
     total = sum(r["process_s"] for r in one_by_one)
     same = [r["final_coverage"] for r in one_by_one] == batched["final_coverage"]
     results["grid"] = {"steps": steps, "settings": GRID, "batched": batched, "one_by_one": one_by_one,
