@@ -71,6 +71,9 @@ class ExploreConfig:
     horizon: int = _f(10, "look-ahead moves N_d (greedy: 1)", "--nd")
     replan_every: int = _f(1, "moves executed between replans N_f, <= N_d (greedy: 1)", "--nf")
     safety_radii: float = _f(2.0, "planner collision radius, median proxy radii")
+    agent: str = _f("drone", "action space: the drone pose grid, or the wheeled robot (forward / turn +-10 deg, "
+                    "camera 1.25 m above the floor)", choices=("drone", "wheeled"))
+    wheel_forward: float = _f(0.065, "wheeled robot: forward step, metres (the paper's 6.5 cm)")
     mode: str | None = _f(None, "renderer mode (None: the renderer's default, fast)", choices=(None, *MODES))
     # imagined map
     occupancy: str = _f("learned", "occupancy backend", choices=BACKENDS)
@@ -99,6 +102,8 @@ class ExploreConfig:
         if self.replan_every > self.horizon:
             raise ValueError(f"replan_every (N_f = {self.replan_every}) must not exceed horizon "
                              f"(N_d = {self.horizon})")
+        if not (math.isfinite(self.wheel_forward) and self.wheel_forward > 0):
+            raise ValueError(f"wheel_forward must be a finite number of metres > 0, got {self.wheel_forward}")
         for name in ("tolerance_radii", "safety_radii"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {getattr(self, name)}")

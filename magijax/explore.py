@@ -44,7 +44,7 @@ from .actions import NO_ACTION, empty_moves, known_move, scene_action_space
 from .camera import Camera
 from .config import ExploreConfig, resolve, rules_name
 from .gaussians import Gaussians, radii_from_knn, sample_proxies
-from .metrics import CoverageTracker, auc as auc_of
+from .metrics import CoverageTracker, auc as auc_of, completeness
 from .occupancy.backends import default_checkpoint, load_backend
 from .occupancy.model import read_checkpoint_info
 from .occupancy.mapping import init_map
@@ -77,6 +77,8 @@ class Episode:
       batch: episodes of its lockstep batch.  devices: JAX devices the batch was sharded over.
       config: the full resolved `ExploreConfig` (``preset`` and ``rules`` name where it came from).
       checkpoint: the learned backend's checkpoint (``path``, ``weights_sha256``); None for other backends.
+      comp_pct, comp_cm: indoor scenes only (None outdoors): the MP3D-style completeness of the reconstruction
+        against the coverage metric's true-surface samples (`metrics.completeness`, 5 cm).
       points: ``[M, 3]`` the reconstruction (every back-projected sensor point).
     """
 
@@ -103,6 +105,8 @@ class Episode:
     checkpoint: dict | None = None
     batch: int = 1
     devices: int = 1
+    comp_pct: float | None = None
+    comp_cm: float | None = None
     points: np.ndarray = dataclasses.field(repr=False, default=None)
 
     def metrics(self) -> dict:
@@ -113,7 +117,7 @@ class Episode:
                 "gains": self.gains.tolist(), "refusals": self.refusals, "refused": self.refused.tolist(),
                 "wall_s": self.wall_s, "compile_s": self.compile_s, "plan_s": self.plan_s.tolist(),
                 "step_s": self.step_s.tolist(), "batch": self.batch, "devices": self.devices,
-                "preset": self.preset, "rules": self.rules,
+                "preset": self.preset, "rules": self.rules, "comp_pct": self.comp_pct, "comp_cm": self.comp_cm,
                 "config": self.config, "checkpoint": self.checkpoint}
 
 
@@ -163,7 +167,8 @@ class Task:
 
 # ExploreConfig fields that are run-time values of a batch (in `Task`) or host-only (the coverage samples):
 # episodes that differ only in these can share a lockstep batch
-RUN_TIME_FIELDS = ("n_beams", "horizon", "replan_every", "safety_radii", "tolerance_radii", "n_samples")
+RUN_TIME_FIELDS = ("n_beams", "horizon", "replan_every", "safety_radii", "tolerance_radii", "n_samples",
+                   "wheel_forward")
 
 
 def decision_kind(policy: str) -> str:
@@ -374,14 +379,18 @@ def _setup(scene: Scene, cfg: ExploreConfig, policy: str, seed: int, start: int 
     statics = _Statics(kind=decision_kind(policy), cam=cam_plan, rules=rules,
                        max_beams=nb if planning else 1, max_horizon=nh if planning else 1, mode=cfg.mode)
     neighbours = proxy_neighbours(proxies) if policy == "frontier" else np.zeros((len(proxies), 1), np.int32)
-    space = scene_action_space(scene)
+    space = scene_action_space(scene, cfg.agent, cfg.wheel_forward)
     task = Task(space=space, d_th=jnp.float32(scene.scale / 2.0), tolerance=jnp.float32(cfg.tolerance_radii * unit),
                 safety=jnp.float32(cfg.safety_radii * unit),
                 max_range=jnp.float32(DEFAULT_MAX_RANGE_FRACTION * scene.scale), neighbours=jnp.asarray(neighbours),
                 n_beams=jnp.int32(nb), horizon=jnp.int32(nh), n_f=jnp.int32(nf), active=jnp.ones((), bool))
     map0 = init_map(cfg.surface_capacity, CAMERA_HISTORY, cfg.n_proxies, scene.scene_box,
                     points_per_view=cfg.points_per_view, seed=seed)
-    pose = space.state(scene.start_indices[k_start])
+    if cfg.agent == "wheeled":  # the start pose's floor position and azimuth (the heading nearest to it)
+        start_c2w = scene.pose_c2w(scene.start_indices[k_start])
+        pose = space.state(start_c2w[:3, 3], float(np.degrees(np.arctan2(start_c2w[1, 2], start_c2w[0, 2]))))
+    else:
+        pose = space.state(scene.start_indices[k_start])
     agent = Agent(gaussians=Gaussians.from_proxies(proxies, np.full(len(proxies), 0.5, np.float32), radii=radii),
                   belief=imagine.init_belief(rules, map0, params), pose=pose, key=jax.random.PRNGKey(seed),
                   target=jnp.int32(-1), abandoned=jnp.zeros(cfg.n_proxies, bool),
@@ -499,12 +508,14 @@ def _run_group(setups: list[_Setup], steps: int, mesh, keep_frames: bool, bar) -
     wall = time.perf_counter() - t_wall
     eps = []
     for s, r in zip(setups, recs):
+        points = np.concatenate(r.points)
+        comp = completeness(s.tracker.samples, points) if s.scene.kind == "indoor" else (None, None)
         ep = Episode(scene=s.scene.name, policy=s.policy, seed=s.seed, start=s.start, steps=steps,
                      coverage=r.coverage, auc=auc_of(r.coverage), final_coverage=float(r.coverage[-1]), c2w=r.c2w,
                      actions=r.actions, gains=r.gains, refused=r.refused, refusals=int(r.refused.sum()),
                      step_s=r.step_s, plan_s=r.plan_s, wall_s=wall, compile_s=float(r.plan_s[0]),
                      config=s.cfg.to_dict(), preset=s.preset, rules=rules_name(s.cfg), checkpoint=s.checkpoint,
-                     points=np.concatenate(r.points), batch=b, devices=int(mesh.devices.size))
+                     points=points, batch=b, devices=int(mesh.devices.size), comp_pct=comp[0], comp_cm=comp[1])
         if keep_frames:
             ep.frames = r.frames
         eps.append(ep)

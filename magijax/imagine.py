@@ -14,7 +14,7 @@ Two pure functions, both inside the episode's compiled programs:
   on the map's carving labels. (b) The occupancy backend is queried and ``opacity = occupancy`` where it
   exceeds `gaussians.OCCUPIED` (0.5), else 0 (`gaussians.opacity_from_occupancy`). Proxies never inside a
   view frustum (``map.seen_at == 0``) have no occupancy: they stay at 0.5, not Gaussians (the authors'
-  code). With a ``budget`` only that many proxies are queried per step: those seen since their last query
+  code), unless the backend ``answers_unseen`` (``oracle_everywhere``, the perfect-imagination bound). With a ``budget`` only that many proxies are queried per step: those seen since their last query
   first (stalest first), then the stalest others; the rest keep their opacity. (c) With ``trust_carving``
   the proxies carved free and never seen as surface get opacity 0, whatever the backend predicts. (d) With
   ``fog = a > 0`` every proxy with no carving evidence (never carved free, never seen as surface: never
@@ -154,6 +154,8 @@ def refresh(cfg: ImagineConfig, g: Gaussians, belief: Belief, key) -> tuple[Gaus
         params, opt_state, loss = step(params, opt_state, m, g.means, key)
     n = g.means.shape[0]
     seen = m.seen_at > 0
+    if cfg.backend.answers_unseen:  # the perfect-imagination bound: the answer holds for unseen space too
+        seen = jnp.ones_like(seen)
     budget = n if cfg.budget is None else min(int(cfg.budget), n)
     if budget == n:
         prob = jnp.where(seen, cfg.backend.query(params, m, g.means), OCCUPIED)  # never seen: exactly 0.5

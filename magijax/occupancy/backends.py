@@ -1,4 +1,5 @@
-"""Occupancy backends behind one interface: ``learned`` (default), ``carving`` and ``oracle``.
+"""Occupancy backends behind one interface: ``learned`` (default), ``carving``, ``oracle`` and
+``oracle_everywhere``.
 
     backend, params = load_backend("learned")                 # the shipped checkpoint
     prob = backend.query(params, map_state, proxies)          # [N] in [0, 1]; pure, jit-able
@@ -16,6 +17,9 @@ proxies (``[N, 3]``, the points whose carving counts the map keeps, N = ``map_st
 - ``oracle``: ``params = {"prob": [N]}``, the true occupancy of a fixed proxy set computed on the host from the
   true mesh (`truth.mesh_occupancy`, the labels the model was trained on); `query` returns it. For upper-bound
   ablations only: it reads the true mesh, which the agent must not.
+- ``oracle_everywhere``: the same answers, and `imagine.refresh` also takes them for proxies the agent has
+  never seen (``answers_unseen``; every other backend leaves those at 0.5): the perfect-imagination bound,
+  a map that knows the occluded and never-seen space too. Upper-bound ablations only.
 """
 
 from __future__ import annotations
@@ -32,7 +36,7 @@ import numpy as np
 from .mapping import MapState, carving_probability, model_inputs, proxy_evidence
 from .model import OccupancyConfig, load_checkpoint, predict_logits
 
-BACKENDS = ("learned", "carving", "oracle")
+BACKENDS = ("learned", "carving", "oracle", "oracle_everywhere")
 DEFAULT_CHECKPOINT_NAME = "occupancy_small"
 
 
@@ -63,6 +67,11 @@ class OccupancyBackend:
             raise ValueError(f"unknown occupancy backend {self.name!r}; choose one of {BACKENDS}")
         if self.name == "learned" and (self.cfg is None or self.graphdef is None):
             raise ValueError("the learned backend needs cfg and graphdef (use load_backend)")
+
+    @property
+    def answers_unseen(self) -> bool:
+        """Whether `imagine.refresh` takes this backend's answer for never-seen proxies too."""
+        return self.name == "oracle_everywhere"
 
     def logits(self, params, map_state: MapState, queries, evidence=None) -> jax.Array:
         """``learned`` only: logits ``[Q]`` of ``queries: [Q, 3]`` (world) with carving counts ``evidence:
@@ -121,17 +130,17 @@ def load_backend(name: str = "learned", checkpoint=None, *, scene=None, proxies=
     """(backend, params) for ``name`` in `BACKENDS`.
 
     learned: loads ``checkpoint`` (default `default_checkpoint`), verified (`model.load_checkpoint`; ``expect``
-    pins the config). carving: no params. oracle: needs ``scene`` and ``proxies`` (the fixed proxy set).
+    pins the config). carving: no params. oracle, oracle_everywhere: need ``scene`` and ``proxies`` (the fixed proxy set).
     """
     if name == "learned":
         cfg, graphdef, params, _ = load_checkpoint(default_checkpoint() if checkpoint is None else checkpoint, expect)
         return OccupancyBackend("learned", cfg, graphdef, rule, chunk), params
     if name == "carving":
         return OccupancyBackend("carving", rule=rule), None
-    if name == "oracle":
+    if name in ("oracle", "oracle_everywhere"):
         if scene is None or proxies is None:
-            raise ValueError("the oracle backend needs scene= and proxies= (it labels them from the true mesh)")
-        return OccupancyBackend("oracle"), oracle_params(scene, proxies)
+            raise ValueError(f"the {name} backend needs scene= and proxies= (it labels them from the true mesh)")
+        return OccupancyBackend(name), oracle_params(scene, proxies)
     raise ValueError(f"unknown occupancy backend {name!r}; choose one of {BACKENDS}")
 
 

@@ -1,0 +1,278 @@
+"""The paper's ablations on dev scenes: N_b x N_d, N_f, proxy density, the imagined-map rules, and the
+perfect-imagination bound (occupancy backends), as one resumable grid of batched episodes.
+
+    python experiments/ablate.py                         # every section, castle_60m + gothic_cathedral, start 0
+    python experiments/ablate.py --sections bound,rules  # some sections (the report covers all finished ones)
+    python experiments/ablate.py --quick                 # tiny preset, castle_60m, 4 steps (a smoke run)
+    python experiments/ablate.py --full --ray auto       # 4 dev scenes x starts 0-2, on a cluster
+    python experiments/ablate.py --table-only            # tables and figures from the committed result file
+
+Sections (every episode: 100 steps, cpu preset, default rules unless the cell says otherwise; seed = start):
+
+- ``nbnd``: magician, N_b in {1, 2, 5, 10} x N_d in {1, 2, 5, 10, 15}, N_f = 1. N_b and N_d are run-time
+  values of one compiled step (`explore_batch`): the cells are ordered so that every lockstep batch holds
+  the largest N_b and the largest N_d, hence one program (the others are masked, bit-identical to separate
+  runs; tests/test_ablate.py).
+- ``nf``: magician N_b = N_d = 10, N_f in {1, 2, 4, 6, 10}.
+- ``density``: magician N_b = N_d = 10 with 0.5x / 1x / 2x / 4x the proxies; the occupancy budget (proxies
+  re-queried per step) scales with them, so the share of the map refreshed per step stays the same.
+- ``rules``: magician and greedy under the default rules and the paper's (``--rules authors``).
+- ``bound``: magician and greedy with the occupancy backends learned (default), carving, oracle (true
+  occupancy of the proxies seen so far) and oracle_everywhere (true occupancy of every proxy, never-seen
+  and occluded ones too; no fog, no budget): the perfect-imagination bound.
+
+Cells equal across sections (the default magician cell is in four) are one episode: the grid fingerprints
+each. The result file (``--results``, default docs/results/ablate.json) holds one row per finished episode
+with its section and cell; the tables (Markdown beside it) and figures (docs/ablate_nbnd.png,
+docs/ablate_bound.png) are recomputed from it by ``--table-only``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from magijax.config import PRESETS, add_arguments, enable_compilation_cache, resolve, use_host_devices
+from magijax.grid import add_grid_arguments, load_records, resolve_jobs, run_grid_from
+from magijax.summary import compact, load_results, mean_std, paired, save_results, select
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = ROOT / "docs"
+SECTIONS = ("bound", "rules", "nbnd", "nf", "density")
+NB, ND = (1, 2, 5, 10), (1, 2, 5, 10, 15)
+NF = (1, 2, 4, 6, 10)
+DENSITY = (0.5, 1.0, 2.0, 4.0)
+BACKENDS = ("learned", "carving", "oracle", "oracle_everywhere")
+BOUND = dict(occupancy="oracle_everywhere", fog=0.0, occupancy_budget=None)
+
+
+def nbnd_order(items: list, batch_size: int, key=lambda x: x) -> list:
+    """``items`` reordered so that every consecutive ``batch_size`` of them holds an item with the largest
+    N_b and one with the largest N_d (``key(item) = (N_b, N_d)``), where the items allow it: then every
+    lockstep batch has the same static maxima, hence one compiled step."""
+    top_b, top_d = max(key(x)[0] for x in items), max(key(x)[1] for x in items)
+    n_batches = -(-len(items) // batch_size)
+    rest = sorted(items, key=lambda x: -key(x)[0] * key(x)[1])
+    batches: list[list] = [[] for _ in range(n_batches)]
+    for want in (lambda x: key(x)[0] == top_b, lambda x: key(x)[1] == top_d):
+        for b in batches:  # seed each batch with a top-N_b and a top-N_d item
+            pick = None if any(want(x) for x in b) else next((x for x in rest if want(x)), None)
+            if pick is not None:
+                rest.remove(pick)
+                b.append(pick)
+    for x in rest:  # then fill, the batch with the least work first
+        i = min((k for k in range(n_batches) if len(batches[k]) < batch_size),
+                key=lambda k: sum(key(y)[0] * key(y)[1] for y in batches[k]))
+        batches[i].append(x)
+    return [x for b in batches for x in b]
+
+
+def cells(section: str, preset: str) -> list[dict]:
+    """The cells of a section: ``{"cell": label, "policy": ..., **settings}``."""
+    base = PRESETS[preset]
+    if section == "nbnd":
+        return [dict(cell=f"N_b={b} N_d={d}", policy="magician", n_beams=b, horizon=d, replan_every=1)
+                for b in NB for d in ND]
+    if section == "nf":
+        return [dict(cell=f"N_f={f}", policy="magician", n_beams=10, horizon=10, replan_every=f) for f in NF]
+    if section == "density":
+        return [dict(cell=f"density={x:g}x", policy="magician", n_beams=10, horizon=10, replan_every=1,
+                     n_proxies=int(round(x * base.n_proxies)),
+                     occupancy_budget=None if base.occupancy_budget is None else
+                     int(round(x * base.occupancy_budget))) for x in DENSITY]
+    if section == "rules":
+        return [dict(cell=f"rules={r}", policy=p, rules=r) for r in ("default", "authors")
+                for p in ("magician", "greedy")]
+    if section == "bound":
+        return [dict(cell=f"occupancy={o}", policy=p, **(BOUND if o == "oracle_everywhere" else {"occupancy": o}))
+                for o in BACKENDS for p in ("magician", "greedy")]
+    raise ValueError(f"unknown section {section!r}; choose from {', '.join(SECTIONS)}")
+
+
+def grid(sections, scenes, starts, preset: str, batch_size: int) -> list[tuple[str, str, dict]]:
+    """(section, cell label, spec) of every episode of ``sections``, in run order."""
+    out = []
+    for sec in sections:
+        cs = cells(sec, preset)
+        if sec == "nbnd":  # ordered for one compiled program
+            items = [(s, k, c) for s in scenes for k in starts for c in cs]
+            for s, k, c in nbnd_order(items, batch_size, key=lambda x: (x[2]["n_beams"], x[2]["horizon"])):
+                c = dict(c)
+                out.append((sec, c.pop("cell"), dict(scene=s, seed=k, start=k, **c)))
+            continue
+        for s in scenes:
+            for k in starts:
+                for c in cs:
+                    c = dict(c)
+                    out.append((sec, c.pop("cell"), dict(scene=s, seed=k, start=k, **c)))
+    return out
+
+
+def expand(rows: list[dict], section: str) -> list[dict]:
+    """The rows of one section, each with its ``cell`` label there (an episode may serve several sections)."""
+    return [dict(r, cell=r["cells"][section]) for r in rows if section in r["cells"]]
+
+
+def _cell_means(rows, metric):
+    return mean_std(r[metric] for r in rows)[0] if rows else float("nan")
+
+
+def tables(rows: list[dict], meta: dict) -> str:
+    """Markdown tables of every section present in ``rows`` (means over scenes and starts)."""
+    out = [f"Command: `{meta.get('command', '?')}`  ", f"Preset `{meta.get('preset')}`, {meta.get('steps')} steps, "
+           f"scenes {', '.join(meta.get('scenes', []))}, starts {meta.get('starts')}; machine: {meta.get('machine')}; "
+           f"date {meta.get('date')}. Each cell: mean over its episodes (n).", ""]
+    sec_rows = lambda s: expand(rows, s)  # noqa: E731
+    r = sec_rows("nbnd")
+    if r:
+        for metric, name in (("auc", "AUC"), ("final_coverage", "final coverage")):
+            out += [f"N_b x N_d, magician, {name}:", "", "| N_b \\ N_d | " + " | ".join(map(str, ND)) + " |",
+                    "|---|" + "---|" * len(ND)]
+            for b in NB:
+                cells_ = [select(r, cell=f"N_b={b} N_d={d}") for d in ND]
+                out.append(f"| {b} | " + " | ".join(f"{_cell_means(c, metric):.3f} (n={len(c)})" if c else "-"
+                                                    for c in cells_) + " |")
+            out.append("")
+    for sec, labels in (("nf", [f"N_f={f}" for f in NF]), ("density", [f"density={x:g}x" for x in DENSITY])):
+        r = sec_rows(sec)
+        if r:
+            out += [f"{sec}, magician N_b = N_d = 10:", "", "| cell | n | AUC | final coverage |", "|---|---|---|---|"]
+            for lab in labels:
+                c = select(r, cell=lab)
+                if c:
+                    out.append(f"| {lab} | {len(c)} | {_cell_means(c, 'auc'):.3f} | {_cell_means(c, 'final_coverage'):.3f} |")
+            out.append("")
+    for sec, labels in (("rules", ["rules=default", "rules=authors"]), ("bound", [f"occupancy={o}" for o in BACKENDS])):
+        r = sec_rows(sec)
+        if r:
+            out += [f"{sec}: magician and greedy, and the paired magician - greedy margin (pp):", "",
+                    "| cell | n | magician AUC / final | greedy AUC / final | margin AUC | margin final |",
+                    "|---|---|---|---|---|---|"]
+            for lab in labels:
+                m, g = select(r, cell=lab, policy="magician"), select(r, cell=lab, policy="greedy")
+                if not (m or g):
+                    continue
+                pa, pf = paired(m, g, "auc"), paired(m, g, "final_coverage")
+                mg = (f"{100 * pa['mean']:+.1f}", f"{100 * pf['mean']:+.1f}") if pa["n"] else ("-", "-")
+                out.append(f"| {lab} | {len(m)} + {len(g)} | {_cell_means(m, 'auc'):.3f} / "
+                           f"{_cell_means(m, 'final_coverage'):.3f} | {_cell_means(g, 'auc'):.3f} / "
+                           f"{_cell_means(g, 'final_coverage'):.3f} | {mg[0]} | {mg[1]} |")
+            out.append("")
+    return "\n".join(out)
+
+
+def figures(rows: list[dict], prefix: Path) -> list[Path]:
+    """The N_b x N_d heatmaps (AUC, final coverage) and the bound's coverage curves, as PNGs."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from magijax.summary import plot_curves
+
+    made = []
+    r = expand(rows, "nbnd")
+    if r:
+        fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+        for ax, (metric, name) in zip(axes, (("auc", "AUC"), ("final_coverage", "final coverage"))):
+            z = np.array([[_cell_means(select(r, cell=f"N_b={b} N_d={d}"), metric) for d in ND] for b in NB])
+            im = ax.imshow(z, cmap="viridis", origin="lower")
+            ax.set_xticks(range(len(ND)), ND)
+            ax.set_yticks(range(len(NB)), NB)
+            ax.set_xlabel("N_d (horizon)")
+            ax.set_ylabel("N_b (beams)")
+            ax.set_title(f"magician {name}")
+            for i in range(len(NB)):
+                for j in range(len(ND)):
+                    if np.isfinite(z[i, j]):
+                        ax.text(j, i, f"{z[i, j]:.3f}", ha="center", va="center", fontsize=7, color="w")
+            fig.colorbar(im, ax=ax, shrink=0.8)
+        fig.tight_layout()
+        path = prefix.parent / f"{prefix.name}_nbnd.png"
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        made.append(path)
+    r = expand(rows, "bound")
+    if r:
+        path = prefix.parent / f"{prefix.name}_bound.png"
+        plot_curves(path, {f"{p} {o}": select(r, policy=p, cell=f"occupancy={o}") for o in BACKENDS
+                           for p in ("magician", "greedy")}, "occupancy backends (mean ± std)")
+        made.append(path)
+    return made
+
+
+def main(argv=None):
+    use_host_devices()  # before JAX starts
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sections", default=",".join(SECTIONS), help=f"comma-separated, of {', '.join(SECTIONS)}")
+    ap.add_argument("--scenes", default=None, help="comma-separated dev scenes (default castle_60m,gothic_cathedral)")
+    ap.add_argument("--starts", default=None, help="comma-separated start indices (default 0; --full 0,1,2)")
+    ap.add_argument("--steps", type=int, default=None, help="moves per episode (default 100; --quick 4)")
+    ap.add_argument("--quick", action="store_true", help="tiny preset, castle_60m, 4 steps")
+    ap.add_argument("--full", action="store_true", help="castle_60m, gothic_cathedral, bullring_arena, arras_belfry x "
+                                                        "starts 0-2")
+    ap.add_argument("--out", default=None, help="grid folder (default runs/ablate[_quick])")
+    ap.add_argument("--results", default=None, help="result file (default docs/results/ablate.json)")
+    ap.add_argument("--table-only", action="store_true", help="tables and figures from --results, run nothing")
+    add_grid_arguments(ap)
+    add_arguments(ap)
+    ap.set_defaults(preset=None, rules=None)
+    args = ap.parse_args(argv)
+    if args.quick and args.full:
+        ap.error("--quick and --full exclude each other")
+    args.preset = args.preset or ("tiny" if args.quick else "cpu")
+    tag = "ablate_quick" if args.quick else "ablate"
+    results = Path(args.results or (ROOT / "runs" / f"{tag}.json" if args.quick else DOCS / "results" / f"{tag}.json"))
+    prefix = (results.parent if args.quick else DOCS) / tag
+    if args.table_only:
+        rows, meta = load_results(results)
+        print(tables(rows, meta))
+        print("figures:", ", ".join(map(str, figures(rows, prefix))))
+        return
+    sections = [s for s in args.sections.split(",") if s]
+    for s in sections:
+        if s not in SECTIONS:
+            ap.error(f"unknown section {s!r}; choose from {', '.join(SECTIONS)}")
+    scenes = (args.scenes.split(",") if args.scenes else ["castle_60m"] if args.quick else
+              ["castle_60m", "gothic_cathedral", "bullring_arena", "arras_belfry"] if args.full else
+              ["castle_60m", "gothic_cathedral"])
+    starts = [int(k) for k in args.starts.split(",") if k] if args.starts else [0, 1, 2] if args.full else [0]
+    args.steps = args.steps or (4 if args.quick else 100)
+    args.out = args.out or str(ROOT / "runs" / tag)
+    extra = {k: v for k, v in vars(args).items() if k in resolve().to_dict() and v is not None}
+    if args.rules is not None:
+        extra["rules"] = args.rules
+    if extra:
+        ap.error(f"ablate.py sets the settings itself; drop {', '.join('--' + k.replace('_', '-') for k in extra)}")
+    enable_compilation_cache()
+    everything = grid(SECTIONS, scenes, starts, args.preset, args.batch_size)
+    todo = [spec for sec, _, spec in grid(sections, scenes, starts, args.preset, args.batch_size)]
+    unique = {j["fingerprint"]: spec for spec, j in zip(todo, resolve_jobs(todo, args.steps, args.preset))}
+    run_grid_from(args, list(unique.values()))
+    # the report covers every section's finished episodes; an episode shared by sections is one row
+    jobs = resolve_jobs([spec for _, _, spec in everything], args.steps, args.preset)
+    by_fp: dict = {}
+    for (sec, cell, _), job, rec in zip(everything, jobs, load_records(args.out, jobs)):
+        if rec is None:
+            continue
+        row = by_fp.setdefault(job["fingerprint"], compact(rec, sections=[], cells={}))
+        row["sections"].append(sec)
+        row["cells"][sec] = cell
+    rows = list(by_fp.values())
+    meta = {"command": "python experiments/ablate.py " + shlex.join(sys.argv[1:] if argv is None else argv),
+            "preset": args.preset, "steps": args.steps, "scenes": scenes, "starts": starts,
+            "sections": [s for s in SECTIONS if any(s in r["sections"] for r in rows)],
+            "episodes": len(by_fp), "devices": sorted({r["devices"] for r in rows})}
+    meta = save_results(results, rows, meta)
+    text = tables(rows, meta)
+    results.with_suffix(".md").write_text(text + "\n")
+    print(text)
+    print("figures:", ", ".join(map(str, figures(rows, prefix))))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,177 @@
+"""Tables and figures of grids of episodes, recomputed from their result files (`experiments/benchmark.py`,
+`experiments/ablate.py`).
+
+    rows = [compact(r, cell="N_b=5") for r in records]    # one small JSON-able row per finished episode
+    save_results("docs/results/x.json", rows, meta)        # the committed result file
+    rows, meta = load_results("docs/results/x.json")
+    print(policy_table(rows, policies, scenes))             # Markdown
+
+Statistics: means with the sample standard deviation over episodes (``ddof = 1``; 0 for one episode), and
+paired differences over the episodes two groups share (same scene, start and seed).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROW_KEYS = ("scene", "policy", "seed", "start", "steps", "auc", "final_coverage", "coverage", "refusals",
+            "comp_pct", "comp_cm", "wall_s", "batch", "devices", "preset", "rules", "fingerprint")
+
+
+def compact(record: dict, **labels) -> dict:
+    """The row of one grid record (a result file's content): `ROW_KEYS`, the settings that differ from a
+    plain run are in ``labels`` (e.g. ``cell="N_b=5 N_d=10"``), and the config fields an ablation varies."""
+    row = {k: record.get(k) for k in ROW_KEYS}
+    cfg = record.get("config", {})
+    row["config"] = {k: cfg.get(k) for k in ("n_beams", "horizon", "replan_every", "n_proxies", "occupancy_budget",
+                                             "occupancy", "fog", "trust_carving", "fade_seen_through",
+                                             "mark_sensor_depth", "agent", "wheel_forward")}
+    row.update(labels)
+    return row
+
+
+def machine() -> str:
+    """A one-line description of this machine (processor, cores, load)."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            names = [ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")]
+        cpu = names[0] if names else cpu
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}"
+
+
+def save_results(path, rows: list[dict], meta: dict) -> dict:
+    """Write the rows with ``meta`` (command, preset, machine, date, ...) as one JSON file, atomically;
+    returns the meta as written (date and machine added where missing)."""
+    from .grid import write_atomic
+
+    meta = dict(meta, date=meta.get("date", time.strftime("%Y-%m-%d")), machine=meta.get("machine", machine()))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(path, json.dumps({"meta": meta, "episodes": rows}, indent=1) + "\n")
+    return meta
+
+
+def load_results(path) -> tuple[list[dict], dict]:
+    data = json.loads(Path(path).read_text())
+    if not isinstance(data, dict) or "episodes" not in data:
+        raise ValueError(f"{path} is not a result file of experiments/benchmark.py or ablate.py (no 'episodes')")
+    return data["episodes"], data.get("meta", {})
+
+
+def mean_std(xs) -> tuple[float, float]:
+    x = np.asarray(list(xs), np.float64)
+    if len(x) == 0:
+        return float("nan"), float("nan")
+    return float(x.mean()), float(x.std(ddof=1)) if len(x) > 1 else 0.0
+
+
+def select(rows, **where) -> list[dict]:
+    """The rows whose fields equal ``where`` (a value may be a tuple of allowed values)."""
+    def ok(r):
+        return all(r.get(k) in v if isinstance(v, tuple) else r.get(k) == v for k, v in where.items())
+    return [r for r in rows if ok(r)]
+
+
+def _pm(xs, scale: float = 1.0, digits: int = 3) -> str:
+    m, s = mean_std(xs)
+    if np.isnan(m):
+        return "-"
+    return f"{scale * m:.{digits}f} ± {scale * s:.{digits}f}"
+
+
+def paired(a_rows, b_rows, metric: str) -> dict:
+    """Mean and standard deviation of ``a - b`` over the episodes both have (same scene, start, seed), the
+    count, and how many ``a`` wins."""
+    b_of = {(r["scene"], r["start"], r["seed"]): r for r in b_rows}
+    d = [r[metric] - b_of[k][metric] for r in a_rows if (k := (r["scene"], r["start"], r["seed"])) in b_of]
+    m, s = mean_std(d)
+    return {"mean": m, "std": s, "n": len(d), "wins": int(sum(x > 0 for x in d))}
+
+
+def policy_table(rows, policies, scenes) -> str:
+    """Per-policy means ± std over every episode (AUC, final coverage, refusals), then per scene."""
+    lines = ["| policy | episodes | AUC | final coverage | refused moves / episode |", "|---|---|---|---|---|"]
+    for p in policies:
+        r = select(rows, policy=p)
+        if r:
+            lines.append(f"| {p} | {len(r)} | {_pm(x['auc'] for x in r)} | {_pm(x['final_coverage'] for x in r)} | "
+                         f"{_pm((x['refusals'] for x in r), digits=1)} |")
+    lines += ["", "| scene | " + " | ".join(f"{p} AUC / final" for p in policies) + " |",
+              "|---|" + "---|" * len(policies)]
+    for s in scenes:
+        cells = []
+        for p in policies:
+            r = select(rows, policy=p, scene=s)
+            cells.append(f"{_pm(x['auc'] for x in r)} / {_pm(x['final_coverage'] for x in r)} (n={len(r)})" if r else "-")
+        lines.append(f"| {s} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def paired_table(rows, base: str, others, scenes=None) -> str:
+    """``base - other`` paired differences in percentage points, over all scenes and per scene."""
+    lines = [f"| {base} - | scenes | pairs | AUC (pp) | final coverage (pp) | {base} higher AUC |", "|---|---|---|---|---|---|"]
+    for o in others:
+        for s in [None] + list(scenes or []):
+            where = {} if s is None else {"scene": s}
+            a, b = select(rows, policy=base, **where), select(rows, policy=o, **where)
+            pa, pf = paired(a, b, "auc"), paired(a, b, "final_coverage")
+            if pa["n"]:
+                lines.append(f"| {o} | {s or 'all'} | {pa['n']} | {100 * pa['mean']:+.1f} ± {100 * pa['std']:.1f} | "
+                             f"{100 * pf['mean']:+.1f} ± {100 * pf['std']:.1f} | {pa['wins']} of {pa['n']} |")
+    return "\n".join(lines)
+
+
+def completeness_table(rows, policies, scenes) -> str:
+    """Comp.(%) and Comp.(cm) (indoor scenes: the rows that have them), mean ± std per scene and policy."""
+    lines = ["| scene | " + " | ".join(f"{p} Comp.(%) / Comp.(cm)" for p in policies) + " |",
+             "|---|" + "---|" * len(policies)]
+    for s in scenes:
+        cells = []
+        for p in policies:
+            r = [x for x in select(rows, policy=p, scene=s) if x.get("comp_pct") is not None]
+            cells.append(f"{_pm((x['comp_pct'] for x in r), digits=1)} / {_pm((x['comp_cm'] for x in r), digits=0)}"
+                         if r else "-")
+        if any(c != "-" for c in cells):
+            lines.append(f"| {s} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def curve_band(rows) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and standard deviation of the coverage curves of ``rows`` (equal lengths), per step."""
+    c = np.asarray([r["coverage"] for r in rows], np.float64)
+    return c.mean(0), (c.std(0, ddof=1) if len(c) > 1 else np.zeros(c.shape[1]))
+
+
+def plot_curves(path, groups: dict, title: str) -> None:
+    """Coverage versus step, one line (mean) and band (± std) per group ``{label: rows}``, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for label, r in groups.items():
+        if not r:
+            continue
+        m, s = curve_band(r)
+        t = np.arange(len(m))
+        ax.plot(t, m, label=f"{label} (n={len(r)})")
+        ax.fill_between(t, m - s, m + s, alpha=0.2)
+    ax.set_xlabel("step")
+    ax.set_ylabel("surface coverage")
+    ax.set_ylim(0, 1)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right")
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
