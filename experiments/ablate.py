@@ -64,8 +64,9 @@ def nbnd_order(items: list, batch_size: int, key=lambda x: x) -> list:
             if pick is not None:
                 rest.remove(pick)
                 b.append(pick)
-    for x in rest:  # then fill, the batch with the least work first
-        i = min((k for k in range(n_batches) if len(batches[k]) < batch_size),
+    cap = [batch_size] * (n_batches - 1) + [len(items) - batch_size * (n_batches - 1)]
+    for x in rest:  # then fill to the cut sizes, the batch with the least work first
+        i = min((k for k in range(n_batches) if len(batches[k]) < cap[k]),
                 key=lambda k: sum(key(y)[0] * key(y)[1] for y in batches[k]))
         batches[i].append(x)
     return [x for b in batches for x in b]
