@@ -22,7 +22,8 @@ Sections (every episode: 100 steps, cpu preset, default rules unless the cell sa
   and occluded ones too; no fog, no budget): the perfect-imagination bound.
 
 Cells equal across sections (the default magician cell is in four) are one episode: the grid fingerprints
-each. The result file (``--results``, default docs/results/ablate.json) holds one row per finished episode
+each. Runs of some sections on some scenes add up: the report covers every finished episode of any section
+on the run's scenes and starts and on the ``--full`` grid's. The result file (``--results``, default docs/results/ablate.json) holds one row per finished episode
 with its section and cell; the tables (Markdown beside it) and figures (docs/ablate_nbnd.png,
 docs/ablate_bound.png) are recomputed from it by ``--table-only``.
 """
@@ -47,6 +48,8 @@ NB, ND = (1, 2, 5, 10), (1, 2, 5, 10, 15)
 NF = (1, 2, 4, 6, 10)
 DENSITY = (0.5, 1.0, 2.0, 4.0)
 BACKENDS = ("learned", "carving", "oracle", "oracle_everywhere")
+FULL_SCENES = ("castle_60m", "gothic_cathedral", "bullring_arena", "arras_belfry")  # dev, outdoor
+FULL_STARTS = (0, 1, 2)
 BOUND = dict(occupancy="oracle_everywhere", fog=0.0, occupancy_budget=None)
 
 
@@ -239,9 +242,8 @@ def main(argv=None):
         if s not in SECTIONS:
             ap.error(f"unknown section {s!r}; choose from {', '.join(SECTIONS)}")
     scenes = (args.scenes.split(",") if args.scenes else ["castle_60m"] if args.quick else
-              ["castle_60m", "gothic_cathedral", "bullring_arena", "arras_belfry"] if args.full else
-              ["castle_60m", "gothic_cathedral"])
-    starts = [int(k) for k in args.starts.split(",") if k] if args.starts else [0, 1, 2] if args.full else [0]
+              list(FULL_SCENES) if args.full else list(FULL_SCENES[:2]))
+    starts = [int(k) for k in args.starts.split(",") if k] if args.starts else list(FULL_STARTS) if args.full else [0]
     args.steps = args.steps or (4 if args.quick else 100)
     args.out = args.out or str(ROOT / "runs" / tag)
     extra = {k: v for k, v in vars(args).items() if k in resolve().to_dict() and v is not None}
@@ -250,7 +252,10 @@ def main(argv=None):
     if extra:
         ap.error(f"ablate.py sets the settings itself; drop {', '.join('--' + k.replace('_', '-') for k in extra)}")
     enable_compilation_cache()
-    everything = grid(SECTIONS, scenes, starts, args.preset, args.batch_size)
+    # the report: every finished episode of any section, over this run's scenes and starts and the --full
+    # grid's (runs of some sections on some scenes add up in one result file)
+    everything = grid(SECTIONS, list(dict.fromkeys(scenes + list(FULL_SCENES))), sorted(set(starts) | set(FULL_STARTS)),
+                      args.preset, args.batch_size)
     todo = [spec for sec, _, spec in grid(sections, scenes, starts, args.preset, args.batch_size)]
     unique = {j["fingerprint"]: spec for spec, j in zip(todo, resolve_jobs(todo, args.steps, args.preset))}
     run_grid_from(args, list(unique.values()))
@@ -265,7 +270,8 @@ def main(argv=None):
         row["cells"][sec] = cell
     rows = list(by_fp.values())
     meta = {"command": "python experiments/ablate.py " + shlex.join(sys.argv[1:] if argv is None else argv),
-            "preset": args.preset, "steps": args.steps, "scenes": scenes, "starts": starts,
+            "preset": args.preset, "steps": args.steps, "scenes": sorted({r["scene"] for r in rows}),
+            "starts": sorted({r["start"] for r in rows}),
             "sections": [s for s in SECTIONS if any(s in r["sections"] for r in rows)],
             "episodes": len(by_fp), "devices": sorted({r["devices"] for r in rows})}
     meta = save_results(results, rows, meta)

@@ -5,13 +5,16 @@
     python experiments/benchmark.py --quick              # 2 test scenes, start 0, 10 steps, tiny preset (minutes)
     python experiments/benchmark.py --full --ray auto    # starts 0-4 (the paper's five), on a cluster
     python experiments/benchmark.py --table-only         # tables and figure from the committed result file
+    python experiments/benchmark.py --split dev --scenes vizdoom_my_way_home,openarena_oa_dm4 --agent wheeled \
+        --results docs/results/benchmark_indoor_wheeled.json   # the indoor setting, wheeled robot
 
 Each (scene, policy, start) is one episode (seed = start) of a grid (`magijax.grid`: lockstep batches,
 one result file per finished episode under ``--out``, a rerun resumes). At the end the script writes
 ``--results`` (default docs/results/benchmark_<split>.json: one compact row per episode and the command,
 preset, machine and date), its tables as Markdown beside it, and the coverage-versus-step figure
-docs/benchmark_<split>_coverage.png (mean and ± std band over episodes, per policy). ``--table-only``
-recomputes the tables and the figure from ``--results`` alone. The test split's meshes are read from
+docs/<results name>_coverage.png (mean and ± std band over episodes, per policy). It also pictures one
+trajectory (docs/<results name>_trajectory.png: magician on the first scene, first start; its poses are in
+the result file). ``--table-only`` recomputes the tables and figures from ``--results`` alone. The test split's meshes are read from
 ``--scenes-dir`` (default ``$MAGIJAX_SCENES``, else ../shared/scenes beside the checkout); bundled names
 need no folder.
 
@@ -24,6 +27,8 @@ from __future__ import annotations
 
 import argparse
 import os
+
+import numpy as np
 import shlex
 import sys
 from pathlib import Path
@@ -31,7 +36,7 @@ from pathlib import Path
 from magijax.config import add_arguments, config_from, enable_compilation_cache, overrides_from, use_host_devices
 from magijax.grid import add_grid_arguments, run_grid_from
 from magijax.policies import POLICIES
-from magijax.scene import SPLITS, find_scene
+from magijax.scene import SPLITS, find_scene, load_scene
 from magijax.summary import (compact, completeness_table, load_results, paired_table, plot_curves, policy_table,
                              save_results, select)
 
@@ -70,9 +75,30 @@ def report(rows, meta, policies, scenes, fig_path: Path | None) -> str:
     return "\n".join(out)
 
 
-def write_outputs(rows, meta, results: Path, fig: Path, policies, scenes) -> str:
+def example_of(records) -> dict | None:
+    """The trajectory the report pictures: magician's episode on the first scene, first start."""
+    for r in records:
+        if r is not None and r["policy"] == "magician":
+            return {k: r[k] for k in ("scene", "policy", "seed", "start", "auc", "final_coverage", "c2w")}
+    return None
+
+
+def plot_example(path: Path, example: dict, scenes_dir) -> None:
+    """Top view of the example episode's path over its scene's true surface (`report.plot_trajectory`)."""
+    from magijax.metrics import surface_samples
+    from magijax.report import plot_trajectory
+
+    scene = load_scene(example["scene"], scenes_dir)
+    title = (f"{example['scene']} {example['policy']} start {example['start']}\nAUC {example['auc']:.3f}, "
+             f"final {example['final_coverage']:.3f}")
+    plot_trajectory(path, surface_samples(scene, 20_000), np.asarray(example["c2w"]), title, box=scene.camera_box)
+
+
+def write_outputs(rows, meta, results: Path, fig: Path, policies, scenes, scenes_dir=None) -> str:
     groups = {p: select(rows, policy=p) for p in policies}
     plot_curves(fig, groups, f"{meta.get('split')} split: coverage (mean ± std over episodes)")
+    if meta.get("example"):
+        plot_example(fig.with_name(fig.name.replace("_coverage", "_trajectory")), meta["example"], scenes_dir)
     text = report(rows, meta, policies, scenes, fig)
     results.with_suffix(".md").write_text(text + "\n")
     return text
@@ -89,7 +115,7 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=None, help="moves per episode (default 100; --quick 10)")
     ap.add_argument("--quick", action="store_true", help="2 scenes, start 0, 10 steps, tiny preset")
     ap.add_argument("--full", action="store_true", help="starts 0-4")
-    ap.add_argument("--out", default=None, help="grid folder (default runs/benchmark_<split>[_quick])")
+    ap.add_argument("--out", default=None, help="grid folder (default runs/<results name>)")
     ap.add_argument("--results", default=None, help="result file (default docs/results/benchmark_<split>.json)")
     ap.add_argument("--table-only", action="store_true", help="tables and figure from --results, run nothing")
     add_grid_arguments(ap)
@@ -106,12 +132,12 @@ def main(argv=None):
     tag = args.split + ("_quick" if args.quick else "")
     results = Path(args.results or (ROOT / "runs" / f"benchmark_{tag}.json" if args.quick
                                     else DOCS / "results" / f"benchmark_{tag}.json"))
-    fig = results.parent / f"benchmark_{tag}_coverage.png" if args.quick else DOCS / f"benchmark_{tag}_coverage.png"
+    fig = (results.parent if args.quick else DOCS) / f"{results.stem}_coverage.png"
     policies = [p for p in args.policies.split(",") if p]
     if args.table_only:
         rows, meta = load_results(results)
         scenes = meta["scenes"]
-        print(write_outputs(rows, meta, results, fig, policies, scenes))
+        print(write_outputs(rows, meta, results, fig, policies, scenes, args.scenes_dir))
         return
     names = args.scenes.split(",") if args.scenes else (
         list(SPLITS["test"]) + list(SPLITS["dev"]) if args.split == "all" else list(SPLITS[args.split]))
@@ -121,7 +147,7 @@ def main(argv=None):
     starts = ([int(k) for k in args.starts.split(",") if k] if args.starts else
               [0] if args.quick else list(range(5)) if args.full else [0, 1, 2])
     args.steps = args.steps or (10 if args.quick else 100)
-    args.out = args.out or str(ROOT / "runs" / f"benchmark_{tag}")
+    args.out = args.out or str(ROOT / "runs" / results.stem)
     fields = overrides_from(args)
     specs = [dict(scene=s, policy=p, seed=k, start=k, rules=args.rules, **fields)
              for k in starts for s in scenes for p in policies]
@@ -131,9 +157,9 @@ def main(argv=None):
     meta = {"command": "python experiments/benchmark.py " + shlex.join(sys.argv[1:] if argv is None else argv),
             "split": args.split, "preset": args.preset, "rules": args.rules or "default", "steps": args.steps,
             "starts": starts, "policies": policies, "scenes": [Path(s).stem for s in scenes],
-            "overrides": fields, "devices": sorted({r["devices"] for r in rows})}
+            "overrides": fields, "devices": sorted({r["devices"] for r in rows}), "example": example_of(records)}
     meta = save_results(results, rows, meta)
-    print(write_outputs(rows, meta, results, fig, policies, meta["scenes"]))
+    print(write_outputs(rows, meta, results, fig, policies, meta["scenes"], args.scenes_dir))
     print(f"\nwrote {results}, {results.with_suffix('.md')} and {fig}")
 
 

@@ -364,14 +364,15 @@ def wheeled(box_min, box_max, *, height: float = 1.25, floor_z: float | None = N
                    camera_z=jnp.float32(z), forward=jnp.float32(forward * scale), n_headings=int(round(n)))
 
 
-def scene_action_space(scene, kind: str = "drone", forward: float = 0.065) -> ActionSpace:
+def scene_action_space(scene, kind: str = "drone", forward: float = 0.065, floor_z: float | None = None) -> ActionSpace:
     """The action space of a `Scene`: its drone pose grid, or a wheeled robot whose camera is 1.25 m above
-    the scene floor (clipped into the camera box) and whose forward step is ``forward`` metres."""
+    ``floor_z`` (default the scene box's floor; clipped into the camera box) and whose forward step is
+    ``forward`` metres."""
     lo, hi = scene.camera_box
     if kind == "drone":
         return drone_grid(lo, hi, shape=scene.grid_shape)
     if kind == "wheeled":
-        floor = float(scene.scene_box[0][2])
+        floor = float(scene.scene_box[0][2]) if floor_z is None else float(floor_z)
         z = float(np.clip(floor + 1.25, lo[2], hi[2]))
         return wheeled(lo, hi, height=0.0, floor_z=z, forward=forward)
     raise ValueError(f"unknown action space kind {kind!r}; use 'drone' or 'wheeled'")

@@ -51,7 +51,7 @@ from .occupancy.mapping import init_map
 from .planner import PlannerConfig, PlanState
 from .policies import (PLANNING_POLICIES, check_policy, frontier_action, make_plan_step, proxy_neighbours,
                        random_action)
-from .scene import Scene, load_scene
+from .scene import Scene, floor_below, load_scene
 from .sensor import (DEFAULT_MAX_RANGE_FRACTION, backproject_each, capture_depth, capture_depths,
                      segment_hits_mesh)
 
@@ -379,18 +379,19 @@ def _setup(scene: Scene, cfg: ExploreConfig, policy: str, seed: int, start: int 
     statics = _Statics(kind=decision_kind(policy), cam=cam_plan, rules=rules,
                        max_beams=nb if planning else 1, max_horizon=nh if planning else 1, mode=cfg.mode)
     neighbours = proxy_neighbours(proxies) if policy == "frontier" else np.zeros((len(proxies), 1), np.int32)
-    space = scene_action_space(scene, cfg.agent, cfg.wheel_forward)
+    if cfg.agent == "wheeled":  # on the floor below the start pose, at the heading nearest to its azimuth
+        start_c2w = scene.pose_c2w(scene.start_indices[k_start])
+        space = scene_action_space(scene, "wheeled", cfg.wheel_forward, floor_below(scene, start_c2w[:3, 3]))
+        pose = space.state(start_c2w[:3, 3], float(np.degrees(np.arctan2(start_c2w[1, 2], start_c2w[0, 2]))))
+    else:
+        space = scene_action_space(scene)
+        pose = space.state(scene.start_indices[k_start])
     task = Task(space=space, d_th=jnp.float32(scene.scale / 2.0), tolerance=jnp.float32(cfg.tolerance_radii * unit),
                 safety=jnp.float32(cfg.safety_radii * unit),
                 max_range=jnp.float32(DEFAULT_MAX_RANGE_FRACTION * scene.scale), neighbours=jnp.asarray(neighbours),
                 n_beams=jnp.int32(nb), horizon=jnp.int32(nh), n_f=jnp.int32(nf), active=jnp.ones((), bool))
     map0 = init_map(cfg.surface_capacity, CAMERA_HISTORY, cfg.n_proxies, scene.scene_box,
                     points_per_view=cfg.points_per_view, seed=seed)
-    if cfg.agent == "wheeled":  # the start pose's floor position and azimuth (the heading nearest to it)
-        start_c2w = scene.pose_c2w(scene.start_indices[k_start])
-        pose = space.state(start_c2w[:3, 3], float(np.degrees(np.arctan2(start_c2w[1, 2], start_c2w[0, 2]))))
-    else:
-        pose = space.state(scene.start_indices[k_start])
     agent = Agent(gaussians=Gaussians.from_proxies(proxies, np.full(len(proxies), 0.5, np.float32), radii=radii),
                   belief=imagine.init_belief(rules, map0, params), pose=pose, key=jax.random.PRNGKey(seed),
                   target=jnp.int32(-1), abandoned=jnp.zeros(cfg.n_proxies, bool),
