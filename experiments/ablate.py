@@ -10,16 +10,20 @@ perfect-imagination bound (occupancy backends), as one resumable grid of batched
 Sections (every episode: 100 steps, cpu preset, default rules unless the cell says otherwise; seed = start):
 
 - ``nbnd``: magician, N_b in {1, 2, 5, 10} x N_d in {1, 2, 5, 10, 15}, N_f = 1. N_b and N_d are run-time
-  values of one compiled step (`explore_batch`): the cells are ordered so that every lockstep batch holds
-  the largest N_b and the largest N_d, hence one program (the others are masked, bit-identical to separate
-  runs; tests/test_ablate.py).
+  values of one compiled step: every beam-search batch of the grid is compiled for N_b = 10, N_d = 15
+  (`run_grid(max_sizes=)`), whatever cells it mixes, and masks its own (bit-identical to separate runs;
+  tests/test_ablate.py).
 - ``nf``: magician N_b = N_d = 10, N_f in {1, 2, 4, 6, 10}.
 - ``density``: magician N_b = N_d = 10 with 0.5x / 1x / 2x / 4x the proxies; the occupancy budget (proxies
-  re-queried per step) scales with them, so the share of the map refreshed per step stays the same.
+  re-queried per step) scales with them, so the share of the map refreshed per step stays the same, and
+  the lengths measured in median proxy radii (planner safety radius, carving / marking tolerance) scale by
+  x^(1/3), the growth of the radius unit's inverse for uniform proxies, so they stay about the same in metres.
 - ``rules``: magician and greedy under the default rules and the paper's (``--rules authors``).
 - ``bound``: magician and greedy with the occupancy backends learned (default), carving, oracle (true
-  occupancy of the proxies seen so far) and oracle_everywhere (true occupancy of every proxy, never-seen
-  and occluded ones too; no fog, no budget): the perfect-imagination bound.
+  occupancy of the proxies seen so far), each with the default fog and budget; oracle without fog and budget
+  (``oracle_nofog``); and oracle_everywhere (true occupancy of every proxy, never-seen and occluded ones
+  too; no fog, no budget): the perfect-imagination bound. oracle_nofog -> oracle_everywhere changes only
+  what the map knows of unseen space.
 
 Cells equal across sections (the default magician cell is in four) are one episode: the grid fingerprints
 each. Runs of some sections on some scenes add up: the report covers every finished episode of any section
@@ -39,7 +43,7 @@ import numpy as np
 
 from magijax.config import PRESETS, add_arguments, enable_compilation_cache, resolve, use_host_devices
 from magijax.grid import add_grid_arguments, load_records, resolve_jobs, run_grid_from
-from magijax.summary import compact, load_results, mean_std, paired, save_results, select
+from magijax.summary import compact, load_results, mean_std, paired, pm_pp, save_results, select
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
@@ -47,32 +51,14 @@ SECTIONS = ("bound", "rules", "nbnd", "nf", "density")
 NB, ND = (1, 2, 5, 10), (1, 2, 5, 10, 15)
 NF = (1, 2, 4, 6, 10)
 DENSITY = (0.5, 1.0, 2.0, 4.0)
-BACKENDS = ("learned", "carving", "oracle", "oracle_everywhere")
+BACKENDS = ("learned", "carving", "oracle", "oracle_nofog", "oracle_everywhere")
+NO_FOG = dict(fog=0.0, occupancy_budget=None)
+BACKEND_SETTINGS = {"learned": {}, "carving": dict(occupancy="carving"), "oracle": dict(occupancy="oracle"),
+                    "oracle_nofog": dict(occupancy="oracle", **NO_FOG),
+                    "oracle_everywhere": dict(occupancy="oracle_everywhere", **NO_FOG)}
+MAX_SIZES = (max(NB), max(ND))
 FULL_SCENES = ("castle_60m", "gothic_cathedral", "bullring_arena", "arras_belfry")  # dev, outdoor
 FULL_STARTS = (0, 1, 2)
-BOUND = dict(occupancy="oracle_everywhere", fog=0.0, occupancy_budget=None)
-
-
-def nbnd_order(items: list, batch_size: int, key=lambda x: x) -> list:
-    """``items`` reordered so that every consecutive ``batch_size`` of them holds an item with the largest
-    N_b and one with the largest N_d (``key(item) = (N_b, N_d)``), where the items allow it: then every
-    lockstep batch has the same static maxima, hence one compiled step."""
-    top_b, top_d = max(key(x)[0] for x in items), max(key(x)[1] for x in items)
-    n_batches = -(-len(items) // batch_size)
-    rest = sorted(items, key=lambda x: -key(x)[0] * key(x)[1])
-    batches: list[list] = [[] for _ in range(n_batches)]
-    for want in (lambda x: key(x)[0] == top_b, lambda x: key(x)[1] == top_d):
-        for b in batches:  # seed each batch with a top-N_b and a top-N_d item
-            pick = None if any(want(x) for x in b) else next((x for x in rest if want(x)), None)
-            if pick is not None:
-                rest.remove(pick)
-                b.append(pick)
-    cap = [batch_size] * (n_batches - 1) + [len(items) - batch_size * (n_batches - 1)]
-    for x in rest:  # then fill to the cut sizes, the batch with the least work first
-        i = min((k for k in range(n_batches) if len(batches[k]) < cap[k]),
-                key=lambda k: sum(key(y)[0] * key(y)[1] for y in batches[k]))
-        batches[i].append(x)
-    return [x for b in batches for x in b]
 
 
 def cells(section: str, preset: str) -> list[dict]:
@@ -86,28 +72,24 @@ def cells(section: str, preset: str) -> list[dict]:
     if section == "density":
         return [dict(cell=f"density={x:g}x", policy="magician", n_beams=10, horizon=10, replan_every=1,
                      n_proxies=int(round(x * base.n_proxies)),
-                     occupancy_budget=None if base.occupancy_budget is None else
-                     int(round(x * base.occupancy_budget))) for x in DENSITY]
+                     occupancy_budget=None if base.occupancy_budget is None else int(round(x * base.occupancy_budget)),
+                     **({} if x == 1.0 else dict(safety_radii=round(base.safety_radii * x ** (1 / 3), 4),
+                                                 tolerance_radii=round(base.tolerance_radii * x ** (1 / 3), 4))))
+                for x in DENSITY]
     if section == "rules":
         return [dict(cell=f"rules={r}", policy=p, rules=r) for r in ("default", "authors")
                 for p in ("magician", "greedy")]
     if section == "bound":
-        return [dict(cell=f"occupancy={o}", policy=p, **(BOUND if o == "oracle_everywhere" else {"occupancy": o}))
-                for o in BACKENDS for p in ("magician", "greedy")]
+        return [dict(cell=f"occupancy={o}", policy=p, **BACKEND_SETTINGS[o]) for o in BACKENDS
+                for p in ("magician", "greedy")]
     raise ValueError(f"unknown section {section!r}; choose from {', '.join(SECTIONS)}")
 
 
-def grid(sections, scenes, starts, preset: str, batch_size: int) -> list[tuple[str, str, dict]]:
+def grid(sections, scenes, starts, preset: str) -> list[tuple[str, str, dict]]:
     """(section, cell label, spec) of every episode of ``sections``, in run order."""
     out = []
     for sec in sections:
         cs = cells(sec, preset)
-        if sec == "nbnd":  # ordered for one compiled program
-            items = [(s, k, c) for s in scenes for k in starts for c in cs]
-            for s, k, c in nbnd_order(items, batch_size, key=lambda x: (x[2]["n_beams"], x[2]["horizon"])):
-                c = dict(c)
-                out.append((sec, c.pop("cell"), dict(scene=s, seed=k, start=k, **c)))
-            continue
         for s in scenes:
             for k in starts:
                 for c in cs:
@@ -154,15 +136,15 @@ def tables(rows: list[dict], meta: dict) -> str:
         r = sec_rows(sec)
         if r:
             out += [f"{sec}: magician and greedy, and the paired magician - greedy margin (pp):", "",
-                    "| cell | n | magician AUC / final | greedy AUC / final | margin AUC | margin final |",
+                    "| cell | pairs | magician AUC / final | greedy AUC / final | margin AUC | margin final |",
                     "|---|---|---|---|---|---|"]
             for lab in labels:
                 m, g = select(r, cell=lab, policy="magician"), select(r, cell=lab, policy="greedy")
                 if not (m or g):
                     continue
                 pa, pf = paired(m, g, "auc"), paired(m, g, "final_coverage")
-                mg = (f"{100 * pa['mean']:+.1f}", f"{100 * pf['mean']:+.1f}") if pa["n"] else ("-", "-")
-                out.append(f"| {lab} | {len(m)} + {len(g)} | {_cell_means(m, 'auc'):.3f} / "
+                mg = (pm_pp(pa), pm_pp(pf)) if pa["n"] else ("-", "-")
+                out.append(f"| {lab} | {pa['n']} | {_cell_means(m, 'auc'):.3f} / "
                            f"{_cell_means(m, 'final_coverage'):.3f} | {_cell_means(g, 'auc'):.3f} / "
                            f"{_cell_means(g, 'final_coverage'):.3f} | {mg[0]} | {mg[1]} |")
             out.append("")
@@ -234,7 +216,9 @@ def main(argv=None):
     prefix = (results.parent if args.quick else DOCS) / tag
     if args.table_only:
         rows, meta = load_results(results)
-        print(tables(rows, meta))
+        text = tables(rows, meta)
+        results.with_suffix(".md").write_text(text + "\n")
+        print(text)
         print("figures:", ", ".join(map(str, figures(rows, prefix))))
         return
     sections = [s for s in args.sections.split(",") if s]
@@ -255,10 +239,10 @@ def main(argv=None):
     # the report: every finished episode of any section, over this run's scenes and starts and the --full
     # grid's (runs of some sections on some scenes add up in one result file)
     everything = grid(SECTIONS, list(dict.fromkeys(scenes + list(FULL_SCENES))), sorted(set(starts) | set(FULL_STARTS)),
-                      args.preset, args.batch_size)
-    todo = [spec for sec, _, spec in grid(sections, scenes, starts, args.preset, args.batch_size)]
+                      args.preset)
+    todo = [spec for sec, _, spec in grid(sections, scenes, starts, args.preset)]
     unique = {j["fingerprint"]: spec for spec, j in zip(todo, resolve_jobs(todo, args.steps, args.preset))}
-    run_grid_from(args, list(unique.values()))
+    run_grid_from(args, list(unique.values()), max_sizes=MAX_SIZES)
     # the report covers every section's finished episodes; an episode shared by sections is one row
     jobs = resolve_jobs([spec for _, _, spec in everything], args.steps, args.preset)
     by_fp: dict = {}

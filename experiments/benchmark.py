@@ -18,8 +18,9 @@ the result file). ``--table-only`` recomputes the tables and figures from ``--re
 ``--scenes-dir`` (default ``$MAGIJAX_SCENES``, else ../shared/scenes beside the checkout); bundled names
 need no folder.
 
-Tables: per policy and per scene, AUC and final coverage as mean ± std over episodes; paired
-magician - other differences (same scene and start); Comp.(%) / Comp.(cm) on the indoor scenes.
+Tables (`magijax.summary`): per policy and per scene, AUC and final coverage as mean ± std over starts;
+paired magician - other differences (same scene and start); Comp.(%) / Comp.(cm) on the indoor scenes
+(the loader detects every test-split mesh as outdoor, so only dev indoor scenes show them).
 Every ExploreConfig field is a flag (`magijax.config.add_arguments`), e.g. ``--agent wheeled``.
 """
 
@@ -136,8 +137,7 @@ def main(argv=None):
     policies = [p for p in args.policies.split(",") if p]
     if args.table_only:
         rows, meta = load_results(results)
-        scenes = meta["scenes"]
-        print(write_outputs(rows, meta, results, fig, policies, scenes, args.scenes_dir))
+        print(write_outputs(rows, meta, results, fig, meta["policies"], meta["scenes"], args.scenes_dir))
         return
     names = args.scenes.split(",") if args.scenes else (
         list(SPLITS["test"]) + list(SPLITS["dev"]) if args.split == "all" else list(SPLITS[args.split]))

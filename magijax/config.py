@@ -72,7 +72,7 @@ class ExploreConfig:
     replan_every: int = _f(1, "moves executed between replans N_f, <= N_d (greedy: 1)", "--nf")
     safety_radii: float = _f(2.0, "planner collision radius, median proxy radii")
     agent: str = _f("drone", "action space: the drone pose grid, or the wheeled robot (forward / turn +-10 deg, "
-                    "camera 1.25 m above the floor)", choices=("drone", "wheeled"))
+                    "camera 1.25 m above the floor below the start)", choices=("drone", "wheeled"))
     wheel_forward: float = _f(0.065, "wheeled robot: forward step, metres (the paper's 6.5 cm)")
     mode: str | None = _f(None, "renderer mode (None: the renderer's default, fast)", choices=(None, *MODES))
     # imagined map

@@ -51,7 +51,7 @@ from .occupancy.mapping import init_map
 from .planner import PlannerConfig, PlanState
 from .policies import (PLANNING_POLICIES, check_policy, frontier_action, make_plan_step, proxy_neighbours,
                        random_action)
-from .scene import Scene, floor_below, load_scene
+from .scene import Scene, clear_of_geometry, floor_below, load_scene
 from .sensor import (DEFAULT_MAX_RANGE_FRACTION, backproject_each, capture_depth, capture_depths,
                      segment_hits_mesh)
 
@@ -383,6 +383,11 @@ def _setup(scene: Scene, cfg: ExploreConfig, policy: str, seed: int, start: int 
         start_c2w = scene.pose_c2w(scene.start_indices[k_start])
         space = scene_action_space(scene, "wheeled", cfg.wheel_forward, floor_below(scene, start_c2w[:3, 3]))
         pose = space.state(start_c2w[:3, 3], float(np.degrees(np.arctan2(start_c2w[1, 2], start_c2w[0, 2]))))
+        where = np.asarray(space.position(pose), np.float64)[None]
+        if not clear_of_geometry((scene.mesh, scene.intersector, scene.kind), where, 0.5 * scene.ground_clearance)[0]:
+            raise ValueError(f"{scene.name}: the wheeled robot's start {k_start} (camera at {where[0].round(2).tolist()}, "
+                             f"1.25 m above the floor below the drone start) is inside or against geometry; pick "
+                             f"another start")
     else:
         space = scene_action_space(scene)
         pose = space.state(scene.start_indices[k_start])
@@ -444,12 +449,14 @@ class _Record:
         self.frames: list | None = [] if keep_frames else None
 
 
-def _run_group(setups: list[_Setup], steps: int, mesh, keep_frames: bool, bar) -> list[Episode]:
+def _run_group(setups: list[_Setup], steps: int, mesh, keep_frames: bool, bar,
+               max_sizes: tuple[int, int] | None = None) -> list[Episode]:
     """Episodes of one group (equal `_Setup.group_key`) in lockstep; one device call per step."""
     t_wall = time.perf_counter()
     b = len(setups)
-    st = dataclasses.replace(setups[0].statics, max_beams=max(s.statics.max_beams for s in setups),
-                             max_horizon=max(s.statics.max_horizon for s in setups))
+    floor = (1, 1) if max_sizes is None or setups[0].statics.kind != "plan" else tuple(int(x) for x in max_sizes)
+    st = dataclasses.replace(setups[0].statics, max_beams=max([floor[0]] + [s.statics.max_beams for s in setups]),
+                             max_horizon=max([floor[1]] + [s.statics.max_horizon for s in setups]))
     n_pad = padded_size(b, mesh.devices.size)
     pads = [setups[0]] * (n_pad - b)
     agents = _stack([_pad_queue(s.agent, st.max_horizon) for s in setups + pads])
@@ -541,7 +548,7 @@ def episode_config(spec: dict, preset: str = "cpu", rules: str | None = None,
 
 def explore_batch(specs: list[dict], steps: int = 100, preset: str = "cpu", *, rules: str | None = None,
                   config: ExploreConfig | None = None, devices=None, progress: bool = False,
-                  keep_frames: bool = False) -> list[Episode]:
+                  keep_frames: bool = False, max_sizes: tuple[int, int] | None = None) -> list[Episode]:
     """Run many episodes in lockstep and return their `Episode` s, in the order of ``specs``.
 
     Each spec is a dict: ``scene`` (a `Scene` or anything `load_scene` accepts; default castle_60m),
@@ -560,7 +567,12 @@ def explore_batch(specs: list[dict], steps: int = 100, preset: str = "cpu", *, r
     two episodes per device with masked episodes (`padded_size`).
 
     ``progress``: one bar per batch.  ``keep_frames``: keep the sensor's RGB + depth in ``ep.frames``.
+    ``max_sizes``: (N_b, N_d) floors of the static search sizes of the beam-search batches, so that batches
+    of a grid with smaller cells compile the same program (the run-time sizes are masked, bit-identically).
     """
+    if max_sizes is not None:
+        if len(max_sizes) != 2 or min(int(x) for x in max_sizes) < 1:
+            raise ValueError(f"max_sizes must be (N_b, N_d) with both >= 1, got {max_sizes!r}")
     if int(steps) < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
     steps = int(steps)
@@ -594,7 +606,7 @@ def explore_batch(specs: list[dict], steps: int = 100, preset: str = "cpu", *, r
             names = sorted({setups[i].scene.name for i in idx})
             desc = f"{len(idx)} episodes" if len(idx) > 1 else f"{names[0]} {setups[idx[0]].policy}"
             bar = tqdm(total=steps + 1, desc=desc, unit="step")
-        eps = _run_group([setups[i] for i in idx], steps, mesh, keep_frames, bar)
+        eps = _run_group([setups[i] for i in idx], steps, mesh, keep_frames, bar, max_sizes)
         if bar is not None:
             bar.close()
         for i, ep in zip(idx, eps):

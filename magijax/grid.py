@@ -130,10 +130,11 @@ def make_batches(jobs: list[dict], batch_size: int) -> list[list[dict]]:
     return [group[i:i + batch_size] for group in by_key.values() for i in range(0, len(group), batch_size)]
 
 
-def run_batch(jobs: list[dict], host_devices: int | None = None) -> list[dict]:
+def run_batch(jobs: list[dict], host_devices: int | None = None, max_sizes: tuple[int, int] | None = None) -> list[dict]:
     """The unit of work of a grid (a local process's task or a Ray task): one `explore_batch` of the jobs;
     returns each episode's record (metrics.json content, ``fingerprint``, ``spec``). ``host_devices``: split
-    the CPU into that many devices first (`config.use_host_devices`; no effect once JAX has started)."""
+    the CPU into that many devices first (`config.use_host_devices`; no effect once JAX has started).
+    ``max_sizes``: `explore_batch`'s static (N_b, N_d) floors."""
     if host_devices:  # a Ray task: its worker process may not have started JAX yet
         from .config import enable_compilation_cache, use_host_devices
 
@@ -145,7 +146,7 @@ def run_batch(jobs: list[dict], host_devices: int | None = None) -> list[dict]:
     steps = {j["steps"] for j in jobs}
     if len(steps) != 1:
         raise ValueError(f"a batch runs one number of steps, got {sorted(steps)}")
-    eps = explore_batch([j["spec"] for j in jobs], steps=steps.pop())
+    eps = explore_batch([j["spec"] for j in jobs], steps=steps.pop(), max_sizes=max_sizes)
     out = []
     for j, ep in zip(jobs, eps):
         if ep.config != j["config"]:
@@ -209,7 +210,7 @@ def _init_worker(counter, pin: bool, workers: int) -> None:
     enable_compilation_cache()
 
 
-def _local_results(batches, workers: int, pin: bool):
+def _local_results(batches, workers: int, pin: bool, max_sizes=None):
     """Yield each batch's records as it finishes, from ``workers`` spawned processes."""
     ctx = multiprocessing.get_context("spawn")
     counter = ctx.Value("i", 0)
@@ -217,7 +218,7 @@ def _local_results(batches, workers: int, pin: bool):
                                   initargs=(counter, pin, workers))
     complete = False
     try:
-        futures = {pool.submit(run_batch, b): b for b in batches}
+        futures = {pool.submit(run_batch, b, None, max_sizes): b for b in batches}
         for f in cf.as_completed(futures):
             err = f.exception()
             yield futures[f], (err if err is not None else f.result())
@@ -230,7 +231,7 @@ def _local_results(batches, workers: int, pin: bool):
             p.terminate()
 
 
-def _ray_results(batches, address: str, cpus_per_task: float):
+def _ray_results(batches, address: str, cpus_per_task: float, max_sizes=None):
     """Yield each batch's records as its Ray task finishes."""
     try:
         import ray
@@ -239,7 +240,7 @@ def _ray_results(batches, address: str, cpus_per_task: float):
     if not ray.is_initialized():
         ray.init(address=None if address == "local" else address, log_to_driver=False)
     task = ray.remote(num_cpus=cpus_per_task)(run_batch)
-    batch_of = {task.remote(b, max(1, int(cpus_per_task))): i for i, b in enumerate(batches)}
+    batch_of = {task.remote(b, max(1, int(cpus_per_task)), max_sizes): i for i, b in enumerate(batches)}
     refs = list(batch_of)
     try:
         while refs:
@@ -256,11 +257,14 @@ def _ray_results(batches, address: str, cpus_per_task: float):
 
 def run_grid(specs: list[dict], out: str | os.PathLike, *, steps: int = 100, preset: str = "cpu",
              rules: str | None = None, batch_size: int = 8, workers: int = 1, pin: bool = False,
-             ray: str | None = None, cpus_per_task: float = 1.0, progress: bool = True) -> list[dict]:
+             ray: str | None = None, cpus_per_task: float = 1.0, progress: bool = True,
+             max_sizes: tuple[int, int] | None = None) -> list[dict]:
     """Run every episode of ``specs`` not yet in ``out`` and return all their records, in spec order.
 
     ``batch_size``: episodes per lockstep batch.  ``workers``: local processes (``pin``: one core each,
     single-threaded XLA).  ``ray``: run the batches as Ray tasks instead ("auto", an address, or "local").
+    ``max_sizes``: (N_b, N_d) floors of every beam-search batch's static search sizes (`explore_batch`), so
+    that the batches of a grid over N_b / N_d compile one program whatever their mix.
     """
     jobs = resolve_jobs(specs, steps, preset, rules)
     names = [j["name"] for j in jobs]
@@ -280,7 +284,8 @@ def run_grid(specs: list[dict], out: str | os.PathLike, *, steps: int = 100, pre
 
         bar = tqdm(total=len(todo), desc="episodes", unit="ep")
     finished = 0
-    results = _ray_results(batches, ray, cpus_per_task) if ray else _local_results(batches, workers, pin)
+    results = (_ray_results(batches, ray, cpus_per_task, max_sizes) if ray
+               else _local_results(batches, workers, pin, max_sizes))
     by_fp = {j["fingerprint"]: j for j in todo}
     failed = []
     try:
@@ -324,13 +329,14 @@ def add_grid_arguments(parser) -> None:
     g.add_argument("--cpus-per-task", type=float, default=1.0, help="Ray CPUs reserved per batch (default 1)")
 
 
-def run_grid_from(args, specs: list[dict]) -> list[dict]:
+def run_grid_from(args, specs: list[dict], max_sizes: tuple[int, int] | None = None) -> list[dict]:
     """`run_grid` with the flags of `add_grid_arguments` (and --out, --steps, --preset); Ctrl-C exits 130."""
     if args.workers < 1:
         raise SystemExit("--workers must be >= 1")
     try:
         return run_grid(specs, args.out, steps=args.steps, preset=args.preset, batch_size=args.batch_size,
-                        workers=args.workers, pin=args.pin, ray=args.ray, cpus_per_task=args.cpus_per_task)
+                        workers=args.workers, pin=args.pin, ray=args.ray, cpus_per_task=args.cpus_per_task,
+                        max_sizes=max_sizes)
     except KeyboardInterrupt:
         raise SystemExit(130) from None
     except GridError as e:

@@ -308,11 +308,12 @@ def first_hits(intersector, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.n
 
 
 def floor_below(scene, point) -> float:
-    """z of the first surface straight below ``point [3]`` (the scene box's floor where nothing is hit): the
-    floor a wheeled robot started at ``point`` stands on."""
+    """z of the first surface straight below ``point [3]`` that faces up at it: the floor a wheeled robot
+    started at ``point`` stands on. The scene box's floor where nothing is hit or the first hit is a back
+    face (the point is inside geometry or under an overhang seen from inside)."""
     p = np.asarray(point, np.float64).reshape(1, 3)
-    dist, _ = first_hits(scene.intersector, p, np.array([[0.0, 0.0, -1.0]]))
-    return float(p[0, 2] - dist[0]) if np.isfinite(dist[0]) else float(scene.scene_box[0][2])
+    dist, back = first_hits(scene.intersector, p, np.array([[0.0, 0.0, -1.0]]))
+    return float(p[0, 2] - dist[0]) if np.isfinite(dist[0]) and not back[0] else float(scene.scene_box[0][2])
 
 
 _AXES = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], np.float64)

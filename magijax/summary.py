@@ -6,8 +6,10 @@
     rows, meta = load_results("docs/results/x.json")
     print(policy_table(rows, policies, scenes))             # Markdown
 
-Statistics: means with the sample standard deviation over episodes (``ddof = 1``; 0 for one episode), and
-paired differences over the episodes two groups share (same scene, start and seed).
+Statistics: means with the sample standard deviation (``ddof = 1``; none shown for one value): per scene
+over its starts, and for a policy's overall row over starts of the scene-averaged metric (the spread a
+rerun with other starts would show, not the spread between scenes); paired differences over the episodes
+two groups share (same scene, start and seed), mean ± std over the pairs.
 """
 
 from __future__ import annotations
@@ -82,29 +84,55 @@ def select(rows, **where) -> list[dict]:
 
 
 def _pm(xs, scale: float = 1.0, digits: int = 3) -> str:
+    """``mean ± std`` (the mean alone for one value, "-" for none)."""
+    xs = list(xs)
     m, s = mean_std(xs)
     if np.isnan(m):
         return "-"
-    return f"{scale * m:.{digits}f} ± {scale * s:.{digits}f}"
+    return f"{scale * m:.{digits}f}" + (f" ± {scale * s:.{digits}f}" if len(xs) > 1 else "")
+
+
+def _key(r) -> tuple:
+    return r["scene"], r["start"], r["seed"]
 
 
 def paired(a_rows, b_rows, metric: str) -> dict:
     """Mean and standard deviation of ``a - b`` over the episodes both have (same scene, start, seed), the
-    count, and how many ``a`` wins."""
-    b_of = {(r["scene"], r["start"], r["seed"]): r for r in b_rows}
-    d = [r[metric] - b_of[k][metric] for r in a_rows if (k := (r["scene"], r["start"], r["seed"])) in b_of]
+    count, and how many ``a`` wins. Each side must hold an episode at most once."""
+    for side in (a_rows, b_rows):
+        keys = [_key(r) for r in side]
+        if len(set(keys)) != len(keys):
+            raise ValueError("paired differences need one episode per (scene, start, seed) on each side")
+    b_of = {_key(r): r for r in b_rows}
+    d = [r[metric] - b_of[_key(r)][metric] for r in a_rows if _key(r) in b_of]
     m, s = mean_std(d)
     return {"mean": m, "std": s, "n": len(d), "wins": int(sum(x > 0 for x in d))}
 
 
+def pm_pp(p: dict) -> str:
+    """A `paired` result in percentage points: ``+mean ± std`` (the mean alone for one pair)."""
+    return f"{100 * p['mean']:+.1f}" + (f" ± {100 * p['std']:.1f}" if p["n"] > 1 else "")
+
+
+def over_starts(rows, metric: str) -> list[float]:
+    """Per start: the mean of ``metric`` over the scenes (the spread over starts, not over scenes)."""
+    starts = sorted({r["start"] for r in rows})
+    return [float(np.mean([r[metric] for r in rows if r["start"] == k])) for k in starts]
+
+
 def policy_table(rows, policies, scenes) -> str:
-    """Per-policy means ± std over every episode (AUC, final coverage, refusals), then per scene."""
+    """Per policy: the mean over every episode and the standard deviation over starts of the scene-averaged
+    metric (AUC, final coverage; refusals: over episodes), then per scene mean ± std over starts."""
     lines = ["| policy | episodes | AUC | final coverage | refused moves / episode |", "|---|---|---|---|---|"]
     for p in policies:
         r = select(rows, policy=p)
         if r:
-            lines.append(f"| {p} | {len(r)} | {_pm(x['auc'] for x in r)} | {_pm(x['final_coverage'] for x in r)} | "
-                         f"{_pm((x['refusals'] for x in r), digits=1)} |")
+            cells = []
+            for metric in ("auc", "final_coverage"):
+                per_start = over_starts(r, metric)
+                sd = mean_std(per_start)[1]
+                cells.append(f"{np.mean([x[metric] for x in r]):.3f}" + (f" ± {sd:.3f}" if len(per_start) > 1 else ""))
+            lines.append(f"| {p} | {len(r)} | {cells[0]} | {cells[1]} | {_pm((x['refusals'] for x in r), digits=1)} |")
     lines += ["", "| scene | " + " | ".join(f"{p} AUC / final" for p in policies) + " |",
               "|---|" + "---|" * len(policies)]
     for s in scenes:
@@ -125,8 +153,7 @@ def paired_table(rows, base: str, others, scenes=None) -> str:
             a, b = select(rows, policy=base, **where), select(rows, policy=o, **where)
             pa, pf = paired(a, b, "auc"), paired(a, b, "final_coverage")
             if pa["n"]:
-                lines.append(f"| {o} | {s or 'all'} | {pa['n']} | {100 * pa['mean']:+.1f} ± {100 * pa['std']:.1f} | "
-                             f"{100 * pf['mean']:+.1f} ± {100 * pf['std']:.1f} | {pa['wins']} of {pa['n']} |")
+                lines.append(f"| {o} | {s or 'all'} | {pa['n']} | {pm_pp(pa)} | {pm_pp(pf)} | {pa['wins']} of {pa['n']} |")
     return "\n".join(lines)
 
 

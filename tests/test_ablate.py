@@ -4,14 +4,16 @@ perfect-imagination backend answers for never-seen proxies; the wheeled robot's 
 space says."""
 
 import importlib.util
-import json
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from magijax import explore
+import pytest
+
+from magijax import explore, explore_batch
+from magijax.explore import compiled_programs
 from magijax.gaussians import OCCUPIED
 from magijax.grid import resolve_jobs, run_grid
 from magijax.imagine import ImagineConfig, refresh
@@ -33,35 +35,31 @@ ablate = _script("ablate")
 benchmark = _script("benchmark")
 
 
-def test_nbnd_order_gives_every_batch_the_largest_sizes():
-    """Every lockstep batch of the N_b x N_d grid holds the largest N_b and N_d (one compiled program), and
-    the order is a permutation of the cells."""
-    for scenes, bs in ((("a",), 8), (("a", "b"), 8), (("a", "b", "c"), 6)):
-        g = ablate.grid(["nbnd"], list(scenes), [0], "cpu", bs)
-        specs = [s for _, _, s in g]
-        assert len(specs) == 20 * len(scenes)
-        assert sorted((s["scene"], s["n_beams"], s["horizon"]) for s in specs) == sorted(
-            (sc, b, d) for sc in scenes for b in ablate.NB for d in ablate.ND)
-        for i in range(0, len(specs), bs):
-            batch = specs[i:i + bs]
-            assert max(s["n_beams"] for s in batch) == 10 and max(s["horizon"] for s in batch) == 15
-
-
 def test_batched_ablation_equals_separate_runs_and_tables_come_from_the_files(tmp_path):
-    """Three (N_b, N_d, N_f) cells and greedy of the ablation grid run as one lockstep batch (one compiled program, the
-    cells masked at run time) give each cell's episode exactly as `explore` alone compiled for that cell; the
-    tables and the paired margin are recomputed from the result file, equal to the per-episode numbers."""
+    """Three (N_b, N_d, N_f) cells of an ablation and greedy run as one lockstep batch of a grid compiled for
+    static sizes (3, 3) (`max_sizes`; the cells masked at run time) give each episode exactly as `explore`
+    alone compiled for that cell; two more batches of other cells with the same static sizes compile nothing
+    new. The tables and paired margins are recomputed from the result file, equal to the per-episode numbers."""
     cells = [dict(n_beams=2, horizon=3, replan_every=1),
              dict(n_beams=3, horizon=2, replan_every=2), dict(n_beams=3, horizon=3, replan_every=1)]
     specs = [dict(scene="castle_60m", policy="magician", seed=1, start=1, occupancy="oracle", **c) for c in cells]
     specs.append(dict(scene="castle_60m", policy="greedy", seed=1, start=1, occupancy="oracle"))
-    records = run_grid(specs, tmp_path / "grid", steps=3, preset="tiny", batch_size=8, progress=False)
+    records = run_grid(specs, tmp_path / "grid", steps=3, preset="tiny", batch_size=8, progress=False,
+                       max_sizes=(3, 3))
     assert {r["batch"] for r in records} == {4}  # one lockstep batch
+    keys = ("coverage", "c2w", "actions", "gains", "refused", "auc", "final_coverage")
     for spec, rec in zip(specs, records):
         solo = explore(spec["scene"], spec["policy"], steps=3, seed=1, start=1, preset="tiny",
                        **{k: v for k, v in spec.items() if k not in ("scene", "policy", "seed", "start")}).metrics()
-        for key in ("coverage", "c2w", "actions", "gains", "refused", "auc", "final_coverage"):
+        for key in keys:
             assert rec[key] == solo[key], (spec, key)
+    step = compiled_programs()["step"]
+    a = explore_batch([specs[0], specs[3]], steps=3, preset="tiny", max_sizes=(3, 3))  # cells up to (2, 3)
+    n = step._cache_size()
+    b = explore_batch(specs[1:3], steps=3, preset="tiny", max_sizes=(3, 3))  # cells up to (3, 3)
+    assert step._cache_size() == n
+    for ep, rec in zip(a + b, [records[0], records[3], records[1], records[2]]):
+        assert all(ep.metrics()[key] == rec[key] for key in keys)
 
     labels = [f"N_b={c['n_beams']} N_d={c['horizon']} N_f={c['replan_every']}" for c in cells] + ["greedy"]
     rows = [compact(r, cell=lab) for r, lab in zip(records, labels)]
@@ -70,15 +68,27 @@ def test_batched_ablation_equals_separate_runs_and_tables_come_from_the_files(tm
     assert meta["command"] == "test" and meta["date"] and meta["machine"]
     for row, rec in zip(back, records):
         assert row["auc"] == rec["auc"] and row["coverage"] == rec["coverage"]
-    # the benchmark report (Markdown) from the file: every mean is the mean of the file's rows
-    text = benchmark.report(back, meta, ["magician", "greedy"], ["castle_60m"], None)
-    m = [r for r in back if r["policy"] == "magician"]
-    mean, std = mean_std(r["auc"] for r in m)
-    assert f"| magician | 3 | {mean:.3f} ± {std:.3f} |" in text
-    d = paired(m, [r for r in back if r["policy"] == "greedy"], "auc")
-    g_auc = records[-1]["auc"]  # the greedy episode pairs with each magician cell (same scene, start, seed)
-    assert d["n"] == 3 and np.isclose(d["mean"], np.mean([r["auc"] - g_auc for r in m]))
-    assert f"| greedy | all | 3 | {100 * d['mean']:+.1f} ± {100 * d['std']:.1f} |" in text
+    # the benchmark report (Markdown) from the file: the means are the file's, one magician cell paired with greedy
+    text = benchmark.report(back[2:], meta, ["magician", "greedy"], ["castle_60m"], None)
+    assert f"| magician | 1 | {back[2]['auc']:.3f} | {back[2]['final_coverage']:.3f} | " in text
+    d_auc, d_fin = back[2]["auc"] - back[3]["auc"], back[2]["final_coverage"] - back[3]["final_coverage"]
+    assert f"| greedy | all | 1 | {100 * d_auc:+.1f} | {100 * d_fin:+.1f} | {int(d_auc > 0)} of 1 |" in text
+    with pytest.raises(ValueError, match="one episode per"):  # three magician cells share one key
+        paired(back[:3], back[3:], "auc")
+
+
+def test_statistics_against_known_values():
+    """Sample standard deviation (ddof 1); the overall row's spread is over starts of scene means, not over
+    all episodes; paired differences by (scene, start, seed)."""
+    assert np.allclose(mean_std([0.1, 0.2, 0.3]), (0.2, 0.1))
+    rows = [dict(scene=s, start=k, seed=k, policy="magician", auc=v, final_coverage=v, refusals=0)
+            for s, vals in (("a", (0.2, 0.4)), ("b", (0.6, 0.8))) for k, v in enumerate(vals)]
+    # per start over scenes: start 0 -> 0.4, start 1 -> 0.6: std 0.1414 (over all four episodes: 0.258)
+    from magijax.summary import policy_table
+    assert "| magician | 4 | 0.500 ± 0.141 | 0.500 ± 0.141 | 0.0 ± 0.0 |" in policy_table(rows, ["magician"], ["a", "b"])
+    g = [dict(r, policy="greedy", auc=r["auc"] - 0.1 * (r["start"] + 1)) for r in rows]
+    d = paired(rows, g, "auc")
+    assert d["n"] == 4 and np.isclose(d["mean"], 0.15) and np.isclose(d["std"], np.std([0.1, 0.2] * 2, ddof=1))
 
 
 def test_ablation_tables_recompute_from_rows():
@@ -128,31 +138,36 @@ def test_oracle_everywhere_answers_for_never_seen_proxies():
 
 
 def test_wheeled_episode_moves_as_its_action_space():
-    """``agent="wheeled"``: a level camera at floor + 1.25 m; every executed move is a forward step of
-    ``wheel_forward`` along the heading or a 10-degree turn in place (or a refusal: no motion); indoors the
-    episode records Comp.(%) / Comp.(cm) of its reconstruction (recomputed here from its points)."""
-    ep = explore("vizdoom_my_way_home", "greedy", steps=4, seed=0, preset="tiny", occupancy="oracle",
+    """``agent="wheeled"``: a level camera 1.25 m above the floor below the start (vizdoom's floor: z = 0);
+    every executed move is a forward step of ``wheel_forward`` along the heading, a turn of +10 deg (left,
+    action 1) or -10 deg (right, action 2) in place, or a refusal (no motion); the episode has both kinds.
+    Indoors it records Comp.(%) / Comp.(cm) of its reconstruction (recomputed here from its points)."""
+    ep = explore("vizdoom_my_way_home", "random", steps=8, seed=0, preset="tiny", occupancy="oracle",
                  agent="wheeled", wheel_forward=0.5)
     c2w = np.asarray(ep.c2w, np.float64)
     np.testing.assert_allclose(c2w[:, 2, 2], 0.0, atol=1e-6)  # level: the view axis is horizontal
-    z = c2w[0, 2, 3]
-    np.testing.assert_allclose(c2w[:, 2, 3], z, atol=1e-6)
+    np.testing.assert_allclose(c2w[:, 2, 3], 1.25, atol=1e-6)
     heading = np.degrees(np.arctan2(c2w[:, 1, 2], c2w[:, 0, 2]))
+    kinds = set()
     for t, a in enumerate(ep.actions):
         step = c2w[t + 1, :3, 3] - c2w[t, :3, 3]
         turn = (heading[t + 1] - heading[t] + 180.0) % 360.0 - 180.0
         if ep.refused[t] or a < 0:
             np.testing.assert_allclose(step, 0.0, atol=1e-6)
-        elif a == 0:
+            continue
+        kinds.add(int(a))
+        if a == 0:
             np.testing.assert_allclose(np.linalg.norm(step), 0.5, rtol=1e-5)
             np.testing.assert_allclose(step[:2] / 0.5, c2w[t, :2, 2], atol=1e-5)
+            np.testing.assert_allclose(turn, 0.0, atol=1e-3)
         else:
-            np.testing.assert_allclose(abs(turn), 10.0, atol=1e-3)
+            np.testing.assert_allclose(turn, 10.0 if a == 1 else -10.0, atol=1e-3)
             np.testing.assert_allclose(step, 0.0, atol=1e-6)
+    assert 0 in kinds and kinds & {1, 2}, ep.actions
     assert ep.comp_pct is not None and ep.metrics()["comp_cm"] == ep.comp_cm
-    samples = explore_samples(ep)
-    assert (ep.comp_pct, ep.comp_cm) == completeness(samples, ep.points)
-    assert json.loads(json.dumps(ep.metrics()))["comp_pct"] == ep.comp_pct
+    assert (ep.comp_pct, ep.comp_cm) == completeness(explore_samples(ep), ep.points)
+    assert 0 < ep.comp_pct < 100
+    assert explore("castle_60m", "random", steps=1, preset="tiny", occupancy="carving").comp_pct is None
 
 
 def explore_samples(ep):
@@ -163,12 +178,33 @@ def explore_samples(ep):
     return CoverageTracker.for_scene(load_scene(ep.scene), n=ep.config["n_samples"], seed=ep.seed).samples
 
 
-def test_benchmark_specs_resolve_test_scenes_by_path():
-    """The benchmark names test-split meshes by path (any worker can load them) and fingerprints them by
-    name and mesh digest: the same mesh under another folder is the same episode."""
-    shared = ROOT.parent / "shared" / "scenes"
+def test_benchmark_specs_resolve_test_scenes_by_path(tmp_path):
+    """The benchmark names meshes by path (any worker can load them) and fingerprints them by name and mesh
+    digest: the same mesh in another folder is the same episode; another mesh under the name is not."""
     bundled = ROOT / "magijax" / "data" / "scenes"
-    a = resolve_jobs([dict(scene=str(bundled / "castle_60m.ply"), seed=0)], 5, "tiny")[0]
-    paths = benchmark.scene_paths(["castle_60m"], str(shared) if shared.is_dir() else None)
-    b = resolve_jobs([dict(scene=paths[0], seed=0)], 5, "tiny")[0]
-    assert a["fingerprint"] == b["fingerprint"] and a["name"].startswith("castle_60m/")
+    (tmp_path / "copy").mkdir()
+    (tmp_path / "copy" / "castle_60m.ply").write_bytes((bundled / "castle_60m.ply").read_bytes())
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "castle_60m.ply").write_bytes((bundled / "gothic_cathedral.ply").read_bytes())
+    fp = [resolve_jobs([dict(scene=p, seed=0)], 5, "tiny")[0]["fingerprint"]
+          for p in [str(bundled / "castle_60m.ply")] + benchmark.scene_paths(["castle_60m"], str(tmp_path / "copy"))
+          + benchmark.scene_paths(["castle_60m"], str(tmp_path / "other"))]
+    assert benchmark.scene_paths(["castle_60m"], str(tmp_path / "copy"))[0].startswith(str(tmp_path))
+    assert fp[0] == fp[1] != fp[2]
+
+
+def test_benchmarks_page_shows_the_tables_of_the_committed_result_files():
+    """docs/benchmarks.md: every table row is recomputed from a committed result file by the script that
+    made it (benchmark.report, ablate.tables), so no number there is typed by hand."""
+    page = (ROOT / "docs" / "benchmarks.md").read_text()
+    results = ROOT / "docs" / "results"
+    files = sorted(results.glob("benchmark_*.json")) + [results / "ablate.json"]
+    assert len(files) >= 3
+    for f in files:
+        rows, meta = load_results(f)
+        text = (ablate.tables(rows, meta) if f.stem == "ablate" else
+                benchmark.report(rows, meta, meta["policies"], meta["scenes"], None))
+        lines = [ln for ln in text.splitlines() if ln.startswith("| ") and not ln.startswith("| ---")]
+        assert len(lines) > 5, f
+        missing = [ln for ln in lines if ln not in page]
+        assert not missing, f"{f.name}: regenerate docs/benchmarks.md's tables ({missing[:2]})"
