@@ -43,7 +43,7 @@ import numpy as np
 
 from magijax.config import PRESETS, add_arguments, enable_compilation_cache, resolve, use_host_devices
 from magijax.grid import add_grid_arguments, load_records, resolve_jobs, run_grid_from
-from magijax.summary import compact, load_results, mean_std, paired, pm_pp, save_results, select
+from magijax.summary import compact, load_results, mean_std, paired, pm_pp, save_results, select, update_page
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
@@ -218,6 +218,7 @@ def main(argv=None):
         rows, meta = load_results(results)
         text = tables(rows, meta)
         results.with_suffix(".md").write_text(text + "\n")
+        update_page(DOCS / "benchmarks.md", results.stem, text)
         print(text)
         print("figures:", ", ".join(map(str, figures(rows, prefix))))
         return
@@ -261,6 +262,7 @@ def main(argv=None):
     meta = save_results(results, rows, meta)
     text = tables(rows, meta)
     results.with_suffix(".md").write_text(text + "\n")
+    update_page(DOCS / "benchmarks.md", results.stem, text)
     print(text)
     print("figures:", ", ".join(map(str, figures(rows, prefix))))
 

@@ -39,7 +39,7 @@ from magijax.grid import add_grid_arguments, run_grid_from
 from magijax.policies import POLICIES
 from magijax.scene import SPLITS, find_scene, load_scene
 from magijax.summary import (compact, completeness_table, load_results, paired_table, plot_curves, policy_table,
-                             save_results, select)
+                             save_results, select, update_page)
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
@@ -102,6 +102,7 @@ def write_outputs(rows, meta, results: Path, fig: Path, policies, scenes, scenes
         plot_example(fig.with_name(fig.name.replace("_coverage", "_trajectory")), meta["example"], scenes_dir)
     text = report(rows, meta, policies, scenes, fig)
     results.with_suffix(".md").write_text(text + "\n")
+    update_page(DOCS / "benchmarks.md", results.stem, text)
     return text
 
 

@@ -202,3 +202,20 @@ def plot_curves(path, groups: dict, title: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def update_page(page, name: str, text: str) -> bool:
+    """Replace the block between ``<!-- BEGIN name -->`` and ``<!-- END name -->`` of the Markdown file
+    ``page`` with ``text`` (the page quotes a result's tables as generated); False when the page has no such
+    block."""
+    page = Path(page)
+    if not page.is_file():
+        return False
+    s = page.read_text()
+    begin, end = f"<!-- BEGIN {name} -->", f"<!-- END {name} -->"
+    if begin not in s or end not in s:
+        return False
+    head, rest = s.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    page.write_text(f"{head}{begin}\n{text.strip()}\n{end}{tail}")
+    return True

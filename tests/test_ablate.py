@@ -4,6 +4,7 @@ perfect-imagination backend answers for never-seen proxies; the wheeled robot's 
 space says."""
 
 import importlib.util
+import json
 from pathlib import Path
 
 import jax
@@ -208,3 +209,5 @@ def test_benchmarks_page_shows_the_tables_of_the_committed_result_files():
         assert len(lines) > 5, f
         missing = [ln for ln in lines if ln not in page]
         assert not missing, f"{f.name}: regenerate docs/benchmarks.md's tables ({missing[:2]})"
+    ceiling = _script("ceiling").table(json.loads((results / "ceiling.json").read_text()))
+    assert all(ln in page for ln in ceiling.splitlines() if ln.startswith("| "))
