@@ -254,7 +254,7 @@ def main(argv=None):
         row["sections"].append(sec)
         row["cells"][sec] = cell
     rows = list(by_fp.values())
-    meta = {"command": "python experiments/ablate.py " + shlex.join(sys.argv[1:] if argv is None else argv),
+    meta = {"command": ("python experiments/ablate.py " + shlex.join(sys.argv[1:] if argv is None else argv)).strip(),
             "preset": args.preset, "steps": args.steps, "scenes": sorted({r["scene"] for r in rows}),
             "starts": sorted({r["start"] for r in rows}),
             "sections": [s for s in SECTIONS if any(s in r["sections"] for r in rows)],

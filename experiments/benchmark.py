@@ -155,7 +155,7 @@ def main(argv=None):
     enable_compilation_cache()
     records = run_grid_from(args, specs)
     rows = [compact(r) for r in records if r is not None]
-    meta = {"command": "python experiments/benchmark.py " + shlex.join(sys.argv[1:] if argv is None else argv),
+    meta = {"command": ("python experiments/benchmark.py " + shlex.join(sys.argv[1:] if argv is None else argv)).strip(),
             "split": args.split, "preset": args.preset, "rules": args.rules or "default", "steps": args.steps,
             "starts": starts, "policies": policies, "scenes": [Path(s).stem for s in scenes],
             "overrides": fields, "devices": sorted({r["devices"] for r in rows}), "example": example_of(records)}
