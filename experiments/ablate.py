@@ -99,8 +99,16 @@ def grid(sections, scenes, starts, preset: str) -> list[tuple[str, str, dict]]:
 
 
 def expand(rows: list[dict], section: str) -> list[dict]:
-    """The rows of one section, each with its ``cell`` label there (an episode may serve several sections)."""
-    return [dict(r, cell=r["cells"][section]) for r in rows if section in r["cells"]]
+    """The rows of one section, each with its ``cell`` label there (an episode may serve several sections),
+    kept only for the (scene, start) blocks that finished every cell of the section, so that each cell
+    averages the same episodes (the default cell also serves sections run on more scenes)."""
+    r = [dict(x, cell=x["cells"][section]) for x in rows if section in x["cells"]]
+    want = {(c["cell"], c["policy"]) for c in cells(section, "cpu")}
+    done: dict = {}
+    for x in r:
+        done.setdefault((x["scene"], x["start"]), set()).add((x["cell"], x["policy"]))
+    full = {k for k, v in done.items() if want <= v}
+    return [x for x in r if (x["scene"], x["start"]) in full]
 
 
 def _cell_means(rows, metric):
@@ -111,7 +119,8 @@ def tables(rows: list[dict], meta: dict) -> str:
     """Markdown tables of every section present in ``rows`` (means over scenes and starts)."""
     out = [f"Command: `{meta.get('command', '?')}`  ", f"Preset `{meta.get('preset')}`, {meta.get('steps')} steps, "
            f"scenes {', '.join(meta.get('scenes', []))}, starts {meta.get('starts')}; machine: {meta.get('machine')}; "
-           f"date {meta.get('date')}. Each cell: mean over its episodes (n).", ""]
+           f"date {meta.get('date')}. Each cell: mean over its episodes (n); a section counts the (scene, start) "
+           "blocks that finished all its cells.", ""]
     sec_rows = lambda s: expand(rows, s)  # noqa: E731
     r = sec_rows("nbnd")
     if r:

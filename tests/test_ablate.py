@@ -93,21 +93,25 @@ def test_statistics_against_known_values():
 
 
 def test_ablation_tables_recompute_from_rows():
-    """ablate.tables: each N_b x N_d cell is the mean of its rows; the bound's margin is magician - greedy
-    over paired episodes. Synthetic rows with known values."""
+    """ablate.tables: each N_b x N_d cell is the mean of its rows over the (scene, start) blocks that finished
+    every cell (a block with one cell is left out); the bound's margin is magician - greedy over pairs.
+    Synthetic rows with known values."""
     rows = []
-    for b in (1, 10):
-        for d in (1, 15):
+    for b in ablate.NB:
+        for d in ablate.ND:
             for k in (0, 1):
                 rows.append(dict(scene="s", seed=k, start=k, policy="magician", auc=0.1 * b + 0.01 * d + 0.001 * k,
                                  final_coverage=0.5, cells={"nbnd": f"N_b={b} N_d={d}"}))
-    for p, auc in (("magician", 0.7), ("greedy", 0.6)):
-        rows.append(dict(scene="s", seed=0, start=0, policy=p, auc=auc, final_coverage=0.8,
-                         cells={"bound": "occupancy=oracle_everywhere"}))
+    rows.append(dict(scene="t", seed=0, start=0, policy="magician", auc=9.0, final_coverage=9.0,
+                     cells={"nbnd": "N_b=10 N_d=15"}))  # an unfinished block
+    for o in ablate.BACKENDS:
+        for p, auc in (("magician", 0.7), ("greedy", 0.6 if o == "oracle_everywhere" else 0.7)):
+            rows.append(dict(scene="s", seed=0, start=0, policy=p, auc=auc, final_coverage=0.8,
+                             cells={"bound": f"occupancy={o}"}))
     text = ablate.tables(rows, {"preset": "cpu", "steps": 100, "scenes": ["s"], "starts": [0, 1]})
     line = next(ln for ln in text.splitlines() if ln.startswith("| 10 |"))
     want = np.mean([0.1 * 10 + 0.01 * 15 + 0.001 * k for k in (0, 1)])
-    assert f"{want:.3f} (n=2)" in line and line.count("(n=2)") == 2 and line.count(" - ") == 3
+    assert line.endswith(f"| {want:.3f} (n=2) |") and line.count("(n=2)") == 5
     bound = next(ln for ln in text.splitlines() if ln.startswith("| occupancy=oracle_everywhere"))
     assert bound.endswith("| +10.0 | +0.0 |")
 
