@@ -167,7 +167,7 @@ def figures(rows: list[dict], prefix: Path) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from magijax.summary import plot_curves
+    from magijax.summary import plot_panels
 
     made = []
     r = expand(rows, "nbnd")
@@ -194,8 +194,9 @@ def figures(rows: list[dict], prefix: Path) -> list[Path]:
     r = expand(rows, "bound")
     if r:
         path = prefix.parent / f"{prefix.name}_bound.png"
-        plot_curves(path, {f"{p} {o}": select(r, policy=p, cell=f"occupancy={o}") for o in BACKENDS
-                           for p in ("magician", "greedy")}, "occupancy backends (mean ± std)")
+        plot_panels(path, {f"{p}: occupancy backends (mean ± std)": {o: select(r, policy=p, cell=f"occupancy={o}")
+                                                                       for o in BACKENDS}
+                           for p in ("magician", "greedy")})
         made.append(path)
     return made
 

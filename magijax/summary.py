@@ -180,25 +180,31 @@ def curve_band(rows) -> tuple[np.ndarray, np.ndarray]:
 
 def plot_curves(path, groups: dict, title: str) -> None:
     """Coverage versus step, one line (mean) and band (± std) per group ``{label: rows}``, as a PNG."""
+    plot_panels(path, {title: groups})
+
+
+def plot_panels(path, panels: dict) -> None:
+    """`plot_curves` with one panel per ``{title: {label: rows}}``, side by side, as one PNG."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for label, r in groups.items():
-        if not r:
-            continue
-        m, s = curve_band(r)
-        t = np.arange(len(m))
-        ax.plot(t, m, label=f"{label} (n={len(r)})")
-        ax.fill_between(t, m - s, m + s, alpha=0.2)
-    ax.set_xlabel("step")
-    ax.set_ylabel("surface coverage")
-    ax.set_ylim(0, 1)
-    ax.grid(alpha=0.3)
-    ax.legend(loc="lower right")
-    ax.set_title(title)
+    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4), squeeze=False)
+    for ax, (title, groups) in zip(axes[0], panels.items()):
+        for label, r in groups.items():
+            if not r:
+                continue
+            m, s = curve_band(r)
+            t = np.arange(len(m))
+            ax.plot(t, m, label=f"{label} (n={len(r)})")
+            ax.fill_between(t, m - s, m + s, alpha=0.15)
+        ax.set_xlabel("step")
+        ax.set_ylabel("surface coverage")
+        ax.set_ylim(0, 1)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="lower right", fontsize=8)
+        ax.set_title(title)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
