@@ -117,15 +117,28 @@ def auc(coverage) -> float:
     return float(np.sum(0.5 * (c[1:] + c[:-1])) / (len(c) - 1))
 
 
+COMP_EXACT_M = 1.0    # completeness: nearest distances are exact up to this many metres ...
+COMP_COARSE_M = 0.05  # ... and within half this voxel's diagonal beyond
+
+
 def completeness(samples, points, threshold: float = 0.05) -> tuple[float, float]:
     """MP3D-style completeness of a reconstruction.
 
     Returns (Comp.(%) = percent of true-surface samples within ``threshold`` metres of ``points``,
-    Comp.(cm) = mean distance in centimetres from the samples to their nearest reconstructed point).
+    Comp.(cm) = mean distance in centimetres from the samples to their nearest reconstructed point; exact for
+    samples within ``COMP_EXACT_M`` of it, within 4.3 cm beyond).
     """
     samples = np.asarray(samples, np.float64)
     points = np.asarray(points, np.float64).reshape(-1, 3)
     if len(points) == 0:
         return 0.0, float("inf")
-    dist, _ = cKDTree(points).query(samples, k=1)
+    # exact nearest distances up to COMP_EXACT_M; an unbounded exact query of samples far from a dense cloud
+    # visits most of the tree (minutes for a few million points), so the farther samples use one point per
+    # COMP_COARSE_M voxel, within sqrt(3) / 2 COMP_COARSE_M (4.3 cm) of every point: their distances (over a
+    # metre) are off by at most that much; Comp.(%) is exact
+    dist, _ = cKDTree(points).query(samples, k=1, distance_upper_bound=max(COMP_EXACT_M, threshold))
+    far = ~np.isfinite(dist)
+    if far.any():
+        _, first = np.unique(np.floor(points / COMP_COARSE_M).astype(np.int64), axis=0, return_index=True)
+        dist[far] = cKDTree(points[first]).query(samples[far], k=1)[0]
     return float(100.0 * np.mean(dist <= threshold)), float(100.0 * dist.mean())

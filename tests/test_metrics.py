@@ -77,3 +77,11 @@ def test_completeness():
     pct, cm = completeness(samples, samples + [0.0, 0.0, 0.07])
     assert pct == 0.0 and cm == pytest.approx(7.0, rel=1e-9)
     assert completeness(samples, np.zeros((0, 3))) == (0.0, float("inf"))
+    # samples far from a dense cloud: exact Comp.(%), Comp.(cm) within 4.3 cm of brute force
+    cloud = np.c_[rng.uniform(0, 2, (20000, 2)), rng.uniform(0, 0.01, 20000)]
+    far = np.c_[rng.uniform(-5, 7, (300, 2)), rng.uniform(-3, 3, 300)]
+    mixed = np.concatenate([far, cloud[:50] + [0.0, 0.0, 0.02]])
+    d = np.sqrt(((mixed[:, None, :] - cloud[None, :, :]) ** 2).sum(-1)).min(1)
+    pct, cm = completeness(mixed, cloud)
+    assert pct == pytest.approx(100.0 * np.mean(d <= 0.05), abs=1e-9)
+    assert abs(cm - 100.0 * d.mean()) <= 4.34 and d.max() > 1.0
