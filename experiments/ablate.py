@@ -201,6 +201,15 @@ def figures(rows: list[dict], prefix: Path) -> list[Path]:
     return made
 
 
+def publish(rows: list[dict], meta: dict, results: Path, prefix: Path) -> None:
+    """Tables (printed, beside the result file, and in docs/benchmarks.md) and figures of a result."""
+    text = tables(rows, meta)
+    results.with_suffix(".md").write_text(text + "\n")
+    update_page(DOCS / "benchmarks.md", results.stem, text)
+    print(text)
+    print("figures:", ", ".join(map(str, figures(rows, prefix))))
+
+
 def main(argv=None):
     use_host_devices()  # before JAX starts
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -225,12 +234,7 @@ def main(argv=None):
     results = Path(args.results or (ROOT / "runs" / f"{tag}.json" if args.quick else DOCS / "results" / f"{tag}.json"))
     prefix = (results.parent if args.quick else DOCS) / tag
     if args.table_only:
-        rows, meta = load_results(results)
-        text = tables(rows, meta)
-        results.with_suffix(".md").write_text(text + "\n")
-        update_page(DOCS / "benchmarks.md", results.stem, text)
-        print(text)
-        print("figures:", ", ".join(map(str, figures(rows, prefix))))
+        publish(*load_results(results), results, prefix)
         return
     sections = [s for s in args.sections.split(",") if s]
     for s in sections:
@@ -260,21 +264,14 @@ def main(argv=None):
     for (sec, cell, _), job, rec in zip(everything, jobs, load_records(args.out, jobs)):
         if rec is None:
             continue
-        row = by_fp.setdefault(job["fingerprint"], compact(rec, sections=[], cells={}))
-        row["sections"].append(sec)
-        row["cells"][sec] = cell
+        by_fp.setdefault(job["fingerprint"], compact(rec, cells={}))["cells"][sec] = cell
     rows = list(by_fp.values())
     meta = {"command": ("python experiments/ablate.py " + shlex.join(sys.argv[1:] if argv is None else argv)).strip(),
             "preset": args.preset, "steps": args.steps, "scenes": sorted({r["scene"] for r in rows}),
             "starts": sorted({r["start"] for r in rows}),
-            "sections": [s for s in SECTIONS if any(s in r["sections"] for r in rows)],
+            "sections": [s for s in SECTIONS if any(s in r["cells"] for r in rows)],
             "episodes": len(by_fp), "devices": sorted({r["devices"] for r in rows})}
-    meta = save_results(results, rows, meta)
-    text = tables(rows, meta)
-    results.with_suffix(".md").write_text(text + "\n")
-    update_page(DOCS / "benchmarks.md", results.stem, text)
-    print(text)
-    print("figures:", ", ".join(map(str, figures(rows, prefix))))
+    publish(rows, save_results(results, rows, meta), results, prefix)
 
 
 if __name__ == "__main__":

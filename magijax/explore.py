@@ -41,7 +41,7 @@ from flax import struct
 
 from . import imagine
 from .actions import NO_ACTION, empty_moves, known_move, scene_action_space
-from .camera import Camera
+from .camera import Camera, angles_from_c2w
 from .config import ExploreConfig, resolve, rules_name
 from .gaussians import Gaussians, radii_from_knn, sample_proxies
 from .metrics import CoverageTracker, auc as auc_of, completeness
@@ -382,7 +382,7 @@ def _setup(scene: Scene, cfg: ExploreConfig, policy: str, seed: int, start: int 
     if cfg.agent == "wheeled":  # on the floor below the start pose, at the heading nearest to its azimuth
         start_c2w = scene.pose_c2w(scene.start_indices[k_start])
         space = scene_action_space(scene, "wheeled", cfg.wheel_forward, floor_below(scene, start_c2w[:3, 3]))
-        pose = space.state(start_c2w[:3, 3], float(np.degrees(np.arctan2(start_c2w[1, 2], start_c2w[0, 2]))))
+        pose = space.state(start_c2w[:3, 3], float(angles_from_c2w(start_c2w)[1]))
         where = np.asarray(space.position(pose), np.float64)[None]
         if not clear_of_geometry((scene.mesh, scene.intersector, scene.kind), where, 0.5 * scene.ground_clearance)[0]:
             raise ValueError(f"{scene.name}: the wheeled robot's start {k_start} (camera at {where[0].round(2).tolist()}, "
