@@ -51,35 +51,38 @@ def cmd_capture(args) -> int:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import trimesh
 
     from .camera import Camera
     from .metrics import CoverageTracker
+    from .report import check_out, staged_folder, write_point_cloud
     from .scene import load_scene
     from .sensor import backproject, capture_depth
 
     t0 = time.perf_counter()
+    out = check_out(args.out)
+    if args.samples < 1:
+        raise ValueError(f"--samples must be >= 1, got {args.samples}")
+    if args.seed < 0:
+        raise ValueError(f"--seed must be >= 0, got {args.seed}")
     scene = load_scene(args.scene, scenes_dir=args.scenes_dir)
     cam = Camera.from_fov(args.height, args.width, args.fov)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     tracker = CoverageTracker.for_scene(scene, n=args.samples, seed=args.seed)
     poses = scene.start_c2w
     depth, rgb = capture_depth(scene, cam, poses, return_rgb=True)
     coverage, points = [], []
-    for k in range(len(poses)):
-        pts = backproject(cam, poses[k], depth[k])
-        points.append(pts)
-        coverage.append(tracker.update(pts))
-        plt.imsave(out / f"rgb_{k:02d}.png", np.clip(rgb[k], 0, 1))
-        plt.imsave(out / f"depth_{k:02d}.png", depth[k], cmap="viridis")
-        print(f"view {k}: {int((depth[k] > 0).sum())} hits, coverage {coverage[-1]:.4f}")
-    cloud = np.concatenate(points)
-    trimesh.PointCloud(cloud).export(out / "reconstruction.ply")
-    metrics = {"scene": scene.name, "kind": scene.kind, "views": len(poses), "height": cam.height,
-               "width": cam.width, "coverage": coverage, "final_coverage": coverage[-1],
-               "c2w": poses.tolist(), "settings": scene.settings, "wall_s": time.perf_counter() - t0}
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
+    with staged_folder(out) as tmp:
+        for k in range(len(poses)):
+            pts = backproject(cam, poses[k], depth[k])
+            points.append(pts)
+            coverage.append(tracker.update(pts))
+            plt.imsave(tmp / f"rgb_{k:02d}.png", np.clip(rgb[k], 0, 1))
+            plt.imsave(tmp / f"depth_{k:02d}.png", depth[k], cmap="viridis")
+            print(f"view {k}: {int((depth[k] > 0).sum())} hits, coverage {coverage[-1]:.4f}")
+        write_point_cloud(tmp / "reconstruction.ply", np.concatenate(points))
+        metrics = {"scene": scene.name, "kind": scene.kind, "views": len(poses), "height": cam.height,
+                   "width": cam.width, "coverage": coverage, "final_coverage": coverage[-1],
+                   "c2w": poses.tolist(), "settings": scene.settings, "wall_s": time.perf_counter() - t0}
+        (tmp / "metrics.json").write_text(json.dumps(metrics, indent=1))
     print(f"{scene.name}: coverage {coverage[-1]:.4f} after {len(poses)} start views; wrote {out}/")
     return 0
 
@@ -88,31 +91,34 @@ def cmd_explore(args) -> int:
     from .config import config_from, enable_compilation_cache
     from .explore import explore
     from .metrics import surface_samples
-    from .report import plot_coverage, plot_trajectory, write_metrics, write_nerfstudio, write_point_cloud
+    from .report import (check_out, plot_coverage, plot_trajectory, staged_folder, write_metrics,
+                         write_nerfstudio, write_point_cloud)
     from .scene import load_scene
 
     config = config_from(args)
+    if args.out:
+        check_out(args.out)
     scene = load_scene(args.scene, scenes_dir=args.scenes_dir)
-    out = Path(args.out) if args.out else Path("runs") / f"{scene.name}_{args.policy}_seed{args.seed}"
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_out(args.out or Path("runs") / f"{scene.name}_{args.policy}_seed{args.seed}")
     enable_compilation_cache(args.compile_cache)
     ep = explore(scene, args.policy, steps=args.steps, seed=args.seed, start=args.start, config=config,
                  progress=not args.quiet, keep_frames=args.export == "nerfstudio")
     ep.preset, ep.rules = args.preset, args.rules
-    write_metrics(out / "metrics.json", ep.metrics())
-    title = f"{scene.name}, {args.policy}, seed {args.seed}"
-    plot_coverage(out / "coverage.png", ep.coverage, ep.auc, title)
-    plot_trajectory(out / "trajectory.png", surface_samples(scene, 20_000, seed=0), ep.c2w, title,
-                    box=scene.camera_box)
-    write_point_cloud(out / "reconstruction.ply", ep.points)
-    if args.export == "nerfstudio":
-        from .camera import Camera
+    with staged_folder(out) as tmp:
+        write_metrics(tmp / "metrics.json", ep.metrics())
+        title = f"{scene.name}, {args.policy}, seed {args.seed}"
+        plot_coverage(tmp / "coverage.png", ep.coverage, ep.auc, title)
+        plot_trajectory(tmp / "trajectory.png", surface_samples(scene, 20_000, seed=0), ep.c2w, title,
+                        box=scene.camera_box)
+        write_point_cloud(tmp / "reconstruction.ply", ep.points)
+        if args.export == "nerfstudio":
+            from .camera import Camera
 
-        cfg = ep.config
-        cam = Camera.from_fov(cfg["sensor_height"], cfg["sensor_width"], cfg["fov_y_deg"])
-        rgb = np.stack([f[0] for f in ep.frames])
-        depth = np.stack([f[1] for f in ep.frames])
-        write_nerfstudio(out / "nerfstudio", cam, ep.c2w, rgb, depth)
+            cfg = ep.config
+            cam = Camera.from_fov(cfg["sensor_height"], cfg["sensor_width"], cfg["fov_y_deg"])
+            rgb = np.stack([f[0] for f in ep.frames])
+            depth = np.stack([f[1] for f in ep.frames])
+            write_nerfstudio(tmp / "nerfstudio", cam, ep.c2w, rgb, depth)
     print(f"{scene.name} {args.policy} seed {args.seed}: final coverage {ep.final_coverage:.4f}, AUC {ep.auc:.4f}, "
           f"{ep.refusals} refused moves, {ep.wall_s:.1f} s (compile {ep.compile_s:.1f} s); wrote {out}/")
     return 0
@@ -127,7 +133,10 @@ def cmd_grid(args) -> int:
         raise ValueError(f"{args.specs}: not valid JSON ({e})") from None
     if not isinstance(specs, list) or not all(isinstance(s, dict) for s in specs):
         raise ValueError(f"{args.specs} must hold a JSON list of episode specs (objects with scene, policy, seed, ...)")
-    records = run_grid_from(args, specs)
+    try:
+        records = run_grid_from(args, specs)
+    except SystemExit as e:  # its one-line error is printed
+        return int(e.code)
     print("| scene | policy | seed | start | N_b | N_d | N_f | AUC | final coverage | refused |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for m in records:
@@ -189,8 +198,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     from .config import use_host_devices
 
+    import warnings
+
     use_host_devices()  # before JAX starts: a batch's shards run in parallel on the CPU's cores
     args = build_parser().parse_args(argv)
+    plain = warnings.formatwarning
+    warnings.formatwarning = lambda message, category, *rest: f"magijax: warning: {message}\n"
     try:
         if args.scenes_dir:
             import os
@@ -201,6 +214,13 @@ def main(argv=None) -> int:
     except (FileNotFoundError, ValueError) as e:
         print(f"magijax: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        out = getattr(args, "out", None)
+        print(f"magijax: interrupted{f'; {out} left as it was' if out and args.command != 'grid' else ''}",
+              file=sys.stderr)
+        return 130
+    finally:
+        warnings.formatwarning = plain
 
 
 if __name__ == "__main__":

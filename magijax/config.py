@@ -47,6 +47,10 @@ def _type_name(tp) -> str:
     return " or ".join(_type_name(a) for a in args) if args else ("None" if tp is type(None) else tp.__name__)
 
 
+MAX_PROXIES = 4_000_000  # caps of the sizes (5x the paper's 800k proxies): above them a run cannot fit in memory
+MAX_PIXELS = 2048 * 2048
+
+
 def _f(default, help: str, *aliases: str, choices=None):
     return dataclasses.field(default=default, metadata={"help": help, "aliases": aliases, "choices": choices})
 
@@ -99,6 +103,15 @@ class ExploreConfig:
                      "surface_capacity", "points_per_view", "n_samples", "n_beams", "horizon", "replan_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name, cap in (("n_proxies", MAX_PROXIES), ("surface_capacity", MAX_PROXIES), ("n_samples", MAX_PROXIES),
+                          ("n_beams", 256), ("horizon", 256)):
+            if getattr(self, name) > cap:
+                raise ValueError(f"{name} = {getattr(self, name)} is above the cap of {cap} (it would not fit in "
+                                 "memory); use a smaller value")
+        for h, w in (("plan_height", "plan_width"), ("sensor_height", "sensor_width")):
+            if getattr(self, h) * getattr(self, w) > MAX_PIXELS:
+                raise ValueError(f"{h} x {w} = {getattr(self, h)} x {getattr(self, w)} is above the cap of "
+                                 f"{MAX_PIXELS} pixels; use a smaller image")
         if self.replan_every > self.horizon:
             raise ValueError(f"replan_every (N_f = {self.replan_every}) must not exceed horizon "
                              f"(N_d = {self.horizon})")

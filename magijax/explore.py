@@ -517,6 +517,14 @@ def _run_group(setups: list[_Setup], steps: int, mesh, keep_frames: bool, bar,
     eps = []
     for s, r in zip(setups, recs):
         points = np.concatenate(r.points)
+        if len(points) == 0:
+            import warnings
+
+            from .scene import SceneWarning
+
+            warnings.warn(f"{s.scene.name}: no view of the episode hit the mesh within the sensor's range "
+                          f"({DEFAULT_MAX_RANGE_FRACTION:g} S): coverage 0 and an empty reconstruction; check the "
+                          "camera box and start poses against the mesh", SceneWarning, stacklevel=2)
         comp = completeness(s.tracker.samples, points) if s.scene.kind == "indoor" else (None, None)
         ep = Episode(scene=s.scene.name, policy=s.policy, seed=s.seed, start=s.start, steps=steps,
                      coverage=r.coverage, auc=auc_of(r.coverage), final_coverage=float(r.coverage[-1]), c2w=r.c2w,

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from .camera import NEAR, Camera, nearest_pixel, project, world_to_camera
+from .checks import check_c2w, check_gaussians
 from .splat import DEFAULT_MODE, S_MIN, Render, render
 
 
@@ -81,6 +82,8 @@ def mark_observed(g, cam: Camera, c2w, depth, tolerance, *, near: float = NEAR) 
       depth: ``[H, W]`` median depth of ``render(g, cam, c2w)``, metres (0 = none).
       tolerance: metres (>= 0).
     """
+    check_c2w(c2w, "mark_observed's c2w", batched=False)
+    check_gaussians(g, "mark_observed's Gaussians")
     depth = jnp.asarray(depth, jnp.float32)
     row, col, z, inside = nearest_pixel(cam, c2w, g.means, near)
     d = depth[row, col]

@@ -98,6 +98,11 @@ class Gaussians:
         r = radii_from_knn(means_np) if radii is None else vector(radii, "radii", 0.0)
         occ = vector(occupancy, "occupancy", 0.0)
         nov = vector(novelty, "novelty", 1.0)
+        for name, a, lo, hi in (("radii", r, 0.0, np.inf), ("occupancy", occ, 0.0, 1.0), ("novelty", nov, 0.0, 1.0)):
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"{name} contain NaN or inf")
+            if a.min() < lo or a.max() > hi:
+                raise ValueError(f"{name} must lie in [{lo}, {hi}], got values in [{a.min():.3g}, {a.max():.3g}]")
         return cls(means=jnp.asarray(means_np), radii=jnp.asarray(r),
                    opacity=opacity_from_occupancy(jnp.asarray(occ), threshold),
                    novelty=jnp.asarray(nov))

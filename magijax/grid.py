@@ -9,12 +9,16 @@ file per finished episode, resumable.
 
 Each spec is an `explore_batch` spec with a scene *name or path* (JSON-able, so it can travel to another
 machine). The grid resolves every spec (`explore.episode_config`) and gives it a fingerprint: the SHA-256
-of everything that decides the episode (scene name and mesh file digest, policy, seed, start, steps, the
-full resolved config, the learned checkpoint's weights digest). Its result is
+of everything that decides the episode (``decided``: scene name and mesh file digest, policy, seed, start,
+steps, the full resolved config, the learned checkpoint's weights digest, and the code version, `code_version`:
+the package version and a digest of its source). Its result is
 ``OUT/episodes/<scene>/<policy>_seed<S>_start<K>_<fingerprint[:12]>.json``: the episode's metrics.json plus
-``fingerprint`` and ``spec``, written to a temporary name and renamed, so a killed grid never leaves half a
-file. A rerun of the same grid skips every episode whose file exists and runs the others; a grid with other
-settings has other fingerprints, so it never mistakes old results for its own.
+``fingerprint``, ``decided`` and ``spec``, written to a temporary name and renamed, so a killed grid never
+leaves half a file. A rerun of the same grid skips exactly the episodes whose fingerprint has a file and
+runs the others, and says why they run (`rerun_reasons`: new, or the same episode made by another code
+version, checkpoint or mesh file); a grid with other settings or code has other fingerprints, so it never
+mistakes old results for its own. (Every edit of the package reruns every episode: a table is made by one
+code version.)
 
 Pending episodes are sorted so that episodes that share a compiled step are together (`explore.batch_key`), then cut
 into batches of at most ``batch_size``; each batch is one `explore_batch` call (one lockstep batch, one
@@ -30,10 +34,10 @@ device call per step) in a worker:
 
 A failed batch is reported and the others go on (the grid then ends with an error naming how many
 failed; a rerun retries them). Ctrl-C stops the grid: batches not started are cancelled, batches in flight
-are stopped and their work is lost, finished episodes stay on disk. One driver per output folder: two
-drivers on one folder would both run its pending episodes. Each record carries ``devices``, the JAX device
-count it ran with; the fingerprint leaves it (and the code version) out, so a resume on another machine
-keeps the episodes done before.
+are stopped and their work is lost, finished episodes stay on disk. One driver per output folder: a
+second driver on a folder in use is refused (a lock on ``OUT/.lock``). Each record carries ``devices``, the JAX device
+count it ran with; the fingerprint leaves it out, so a resume on a machine with another core count keeps
+the episodes done before.
 """
 
 from __future__ import annotations
@@ -45,6 +49,8 @@ import multiprocessing
 import os
 import sys
 from pathlib import Path
+
+from .version import code_version
 
 RESULTS = "episodes"
 
@@ -59,6 +65,17 @@ def _file_digest(path: Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+# what may change under an episode that is otherwise the same (its reason to rerun), by key of ``decided``
+_PROVENANCE = {"code": "code version", "checkpoint_sha256": "checkpoint", "scene_file": "scene file"}
+
+
+def _settings_key(decided: dict) -> str:
+    """The digest of ``decided`` without its provenance (code, checkpoint, mesh file digest): equal for one
+    episode made by other code or from another checkpoint or mesh file."""
+    rest = {k: v for k, v in decided.items() if k not in _PROVENANCE}
+    return hashlib.sha256(json.dumps(rest, sort_keys=True).encode()).hexdigest()
 
 
 def _scene_identity(scene: str, cache: dict) -> dict:
@@ -109,11 +126,13 @@ def resolve_jobs(specs: list[dict], steps: int, preset: str = "cpu", rules: str 
         if cfg.occupancy == "learned":
             weights = weights or read_checkpoint_info(default_checkpoint())["weights_sha256"]
             checkpoint = weights
-        decided = {"scene": ident, "policy": spec["policy"], "seed": spec["seed"], "start": spec["start"],
-                   "steps": int(steps), "config": cfg.to_dict(), "checkpoint_sha256": checkpoint}
+        decided = {"scene": ident["name"], "scene_file": ident["mesh_sha256"], "policy": spec["policy"],
+                   "seed": spec["seed"], "start": spec["start"], "steps": int(steps), "config": cfg.to_dict(),
+                   "checkpoint_sha256": checkpoint, "code": code_version()}
         fp = hashlib.sha256(json.dumps(decided, sort_keys=True).encode()).hexdigest()
         name = f"{ident['name']}/{spec['policy']}_seed{spec['seed']}_start{spec['start']}_{fp[:12]}.json"
-        jobs.append({"spec": spec, "config": cfg.to_dict(), "fingerprint": fp, "name": name, "steps": int(steps)})
+        jobs.append({"spec": spec, "config": cfg.to_dict(), "fingerprint": fp, "name": name, "steps": int(steps),
+                     "decided": decided})
     return jobs
 
 
@@ -152,7 +171,7 @@ def run_batch(jobs: list[dict], host_devices: int | None = None, max_sizes: tupl
         if ep.config != j["config"]:
             raise RuntimeError(f"episode {j['name']} ran with another config than the grid resolved")
         rec = ep.metrics()
-        rec.update(fingerprint=j["fingerprint"], spec=j["spec"], load_avg=os.getloadavg()[0])
+        rec.update(fingerprint=j["fingerprint"], decided=j["decided"], spec=j["spec"], load_avg=os.getloadavg()[0])
         out.append(rec)
     return out
 
@@ -255,6 +274,31 @@ def _ray_results(batches, address: str, cpus_per_task: float, max_sizes=None):
             ray.cancel(r, force=True)
 
 
+def rerun_reasons(out: str | os.PathLike, todo: list[dict]) -> dict[str, int]:
+    """Why the pending jobs run: for each, the provenance (`_PROVENANCE`: code version, checkpoint, scene
+    file) in which the result of the same episode already in ``out`` differs, or "new" where ``out`` holds
+    none. Returns counts by reason."""
+    root = Path(out) / RESULTS
+    found: dict = {}
+    for folder in {Path(j["name"]).parent for j in todo}:
+        for f in (root / folder).glob("*.json") if (root / folder).is_dir() else ():
+            try:
+                decided = json.loads(f.read_text()).get("decided")
+            except (OSError, json.JSONDecodeError, UnicodeDecodeError, AttributeError):
+                continue
+            if isinstance(decided, dict):
+                found.setdefault(_settings_key(decided), []).append(decided)
+    reasons: dict[str, int] = {}
+    for j in todo:
+        old = found.get(_settings_key(j["decided"]))
+        why = "new"
+        if old:
+            diff = [label for k, label in _PROVENANCE.items() if old[-1].get(k) != j["decided"][k]]
+            why = "changed " + " and ".join(diff) if diff else "new"
+        reasons[why] = reasons.get(why, 0) + 1
+    return reasons
+
+
 def run_grid(specs: list[dict], out: str | os.PathLike, *, steps: int = 100, preset: str = "cpu",
              rules: str | None = None, batch_size: int = 8, workers: int = 1, pin: bool = False,
              ray: str | None = None, cpus_per_task: float = 1.0, progress: bool = True,
@@ -272,12 +316,42 @@ def run_grid(specs: list[dict], out: str | os.PathLike, *, steps: int = 100, pre
         raise ValueError("the grid lists the same episode twice")
     root = Path(out) / RESULTS
     root.mkdir(parents=True, exist_ok=True)
+    with _driver_lock(Path(out)):
+        return _run_locked(jobs, out, root, batch_size, workers, pin, ray, cpus_per_task, progress, max_sizes)
+
+
+def _driver_lock(out: Path):
+    """An exclusive lock on ``out/.lock`` for this driver (refused with a ValueError while another holds it)."""
+    import contextlib
+    import fcntl
+
+    @contextlib.contextmanager
+    def held():
+        with open(out / ".lock", "a+") as f:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                f.seek(0)
+                raise ValueError(f"another grid driver (pid {f.read().strip() or '?'}) is running on {out}; "
+                                 "wait for it or use another --out") from None
+            f.seek(0)
+            f.truncate()
+            f.write(str(os.getpid()))
+            f.flush()
+            yield
+
+    return held()
+
+
+def _run_locked(jobs, out, root, batch_size, workers, pin, ray, cpus_per_task, progress, max_sizes):
     done = load_records(out, jobs)
     todo = [j for j, r in zip(jobs, done) if r is None]
     batches = make_batches(todo, batch_size)
     where = f"Ray ({ray})" if ray else f"{workers} local process{'es' if workers > 1 else ''}"
-    print(f"{len(jobs) - len(todo)} of {len(jobs)} episodes done; {len(todo)} to run in {len(batches)} batches "
-          f"on {where}; results in {root}/", flush=True)
+    why = rerun_reasons(out, todo)
+    said = "" if set(why) <= {"new"} else " (" + ", ".join(f"{n} {r}" for r, n in sorted(why.items())) + ")"
+    print(f"{len(jobs) - len(todo)} of {len(jobs)} episodes done; {len(todo)} to run{said} in {len(batches)} "
+          f"batches on {where}; results in {root}/", flush=True)
     bar = None
     if progress and todo:
         from tqdm import tqdm
@@ -342,3 +416,6 @@ def run_grid_from(args, specs: list[dict], max_sizes: tuple[int, int] | None = N
     except GridError as e:
         print(f"magijax: error: {e}", file=sys.stderr)
         raise SystemExit(1) from None
+    except (ValueError, FileNotFoundError) as e:
+        print(f"magijax: error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None

@@ -59,6 +59,7 @@ from flax import struct
 
 from .actions import NO_ACTION, ActionSpace, legal_moves
 from .camera import Camera
+from .checks import check_gaussians
 from .gain import coverage_gain, gain_contribution, mark_observed
 from .splat import DEFAULT_MODE, render
 
@@ -572,8 +573,12 @@ def beam_search(g, cam: Camera, start, space: ActionSpace, n_beams=10, horizon=1
     _check_positive(tolerance, "tolerance", allow_zero=True)
     _check_positive(safety_radius, "safety_radius", allow_zero=True)
     _check_gaussians(g)
+    check_gaussians(g, "beam_search's Gaussians")
     if not isinstance(space, ActionSpace):
         raise ValueError(f"space must be an ActionSpace (drone_grid(...), wheeled(...)), got {type(space).__name__}")
+    if isinstance(start, (np.ndarray, jax.Array, list, tuple)) and np.shape(start)[-2:] == (4, 4):
+        raise ValueError(f"start must be a pose state of the space (space.state(...)), got an array of shape "
+                         f"{list(np.shape(start))}: a c2w is not a state; find its grid index first")
     if not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(start)):
         if not bool(space.contains(start)):
             raise ValueError(f"start pose {start} is outside the action space (its grid / camera box)")

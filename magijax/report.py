@@ -6,7 +6,10 @@ Host-side (numpy, matplotlib with the Agg backend, trimesh, Pillow from matplotl
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -84,9 +87,55 @@ def plot_trajectory(path: Path, surface: np.ndarray, c2w: np.ndarray, title: str
 
 
 def write_point_cloud(path: Path, points: np.ndarray) -> None:
+    """A PLY point cloud; no points give a valid PLY with zero vertices."""
     import trimesh
 
-    trimesh.PointCloud(np.asarray(points, np.float64).reshape(-1, 3)).export(str(path))
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    if len(pts) == 0:  # trimesh cannot export an empty cloud
+        Path(path).write_text("ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\n"
+                              "property float z\nend_header\n")
+        return
+    trimesh.PointCloud(pts).export(str(path))
+
+
+def check_out(out: str | os.PathLike, flag: str = "--out") -> Path:
+    """The output folder ``out``, checked before any work: not an existing file, and its parent folder
+    writable (a test file is created and removed). Raises ValueError naming the flag."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{flag} {out} is a file; name a folder")
+    parent = out.absolute().parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        probe = parent / f".{out.name}.probe-{os.getpid()}"
+        probe.write_text("")
+        probe.unlink()
+        if out.is_dir() and not os.access(out, os.W_OK | os.X_OK):
+            raise PermissionError(f"cannot write into {out}")
+    except OSError as e:
+        raise ValueError(f"{flag} {out} is not writable ({e.strerror or e}); choose another folder") from None
+    return out
+
+
+@contextlib.contextmanager
+def staged_folder(out: str | os.PathLike):
+    """Yield a fresh temporary folder beside ``out``; on success it replaces ``out`` whole (the old folder,
+    if any, is renamed aside first and removed after), so ``out`` never mixes files of two runs and a run
+    killed while writing leaves ``out`` as it was. On an exception the temporary folder is removed."""
+    out = Path(out)
+    tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    old = out.with_name(f".{out.name}.old-{os.getpid()}")
+    if out.exists():
+        os.replace(out, old)
+    os.replace(tmp, out)
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def write_nerfstudio(folder: Path, cam, c2w: np.ndarray, rgb: np.ndarray, depth: np.ndarray) -> Path:

@@ -32,6 +32,12 @@ pose grid with cells of about ``S / 4`` (outdoor) or ``S / 10`` (indoor); 5 seed
 cells clear of geometry. "Indoor" is detected when the mesh seen from outside its bounds shows mostly back
 faces (normals pointing into rooms, see `detect_kind`).
 
+Checks on load (one-line ValueErrors naming the file and the field): unknown settings keys, wrong types,
+boxes that are not finite with min < max, a pose grid above `MAX_GRID_CELLS`, a camera box farther than one
+scene size from the scene box, given start poses inside geometry, degenerate meshes. A mesh far from the
+origin is recentred (`FAR_FROM_ORIGIN_M`; the offset goes in ``settings["offset"]``) and a mesh detected indoor
+without a cell inside a room is taken for an object with inverted normals, each with a `SceneWarning`.
+
 The drone pose grid has elevations {-60, -30, 0, 30, 60} deg and 10 azimuth steps of 36 deg (the paper); its
 constants and the derived grid shape belong to the action space (`actions.ELEVATIONS_DEG`, `actions.N_AZIMUTH`,
 `actions.grid_shape`).
@@ -64,6 +70,14 @@ N_START_POSES = 5
 CAMERA_MARGIN_FRACTION = 0.2     # outdoor camera box grows the scene box by this fraction of S
 CLEARANCE_FRACTION = 0.02        # ground clearance / indoor wall margin as a fraction of S ...
 MIN_CLEARANCE_M = 0.5            # ... but at least this many metres
+SETTINGS_KEYS = ("kind", "up_axis", "scene_box", "camera_box", "pose_grid", "start_poses", "ground_clearance")
+MAX_GRID_CELLS = 32_768          # pose-grid positions (x 50 orientations); the action space's tables scale with it
+FAR_FROM_ORIGIN_M = 1_000.0      # a mesh whose centre is farther than this (and 10 extents) is recentred:
+                                 # float32 poses and depths lose centimetres at 1e6 m
+
+
+class SceneWarning(UserWarning):
+    """Something about a scene that was fixed on load (recentred, normals flipped) or that empties a run."""
 
 
 def _y_up_to_z_up(points: np.ndarray) -> np.ndarray:
@@ -216,6 +230,9 @@ def read_mesh(path: Path) -> trimesh.Trimesh:
     if not np.all(np.isfinite(mesh.vertices)):
         raise ValueError(f"mesh file {path} has non-finite vertex coordinates")
     mesh.remove_unreferenced_vertices()
+    if not mesh.area > 0 or not np.max(mesh.extents) > 0:
+        raise ValueError(f"mesh file {path} is degenerate (total area {mesh.area:.3g} m^2, extents "
+                         f"{np.round(mesh.extents, 6).tolist()} m): its triangles have no area")
     return mesh
 
 
@@ -237,13 +254,54 @@ def _read_settings(path: Path) -> dict:
     return data
 
 
+def _check_settings(data: dict, path: Path) -> dict:
+    """The magijax-layout settings of ``path`` with their types checked (boxes are checked by `_box`); one
+    ValueError naming the file and the field for the first problem."""
+    import difflib
+
+    unknown = [k for k in data if k not in SETTINGS_KEYS]
+    if unknown:
+        hints = {k: difflib.get_close_matches(k, SETTINGS_KEYS, n=1) for k in unknown}
+        said = ", ".join(f"{k!r}" + (f" (did you mean {h[0]!r}?)" if h else "") for k, h in hints.items())
+        raise ValueError(f"scene settings {path}: unknown field {said}; the fields are {', '.join(SETTINGS_KEYS)}")
+
+    def ints(value, what, shape):
+        a = np.asarray(value, dtype=object)
+        if a.ndim != len(shape) or any(n is not None and a.shape[i] != n for i, n in enumerate(shape)) or \
+                a.size == 0 or not all(isinstance(v, int) and not isinstance(v, bool) for v in a.ravel()):
+            want = "3 integers [nx, ny, nz]" if shape == (3,) else "a list of [ix, iy, iz, i_elev, i_azim] integer lists"
+            raise ValueError(f"scene settings {path}: {what} must be {want}, got {value!r}")
+        return np.asarray(value, np.int64)
+
+    out = dict(data)
+    if "kind" in out and out["kind"] not in ("outdoor", "indoor"):
+        raise ValueError(f"scene settings {path}: kind must be 'outdoor' or 'indoor', got {out['kind']!r}")
+    if "up_axis" in out and out["up_axis"] not in ("z", "y"):
+        raise ValueError(f"scene settings {path}: up_axis must be 'z' or 'y', got {out['up_axis']!r}")
+    if "pose_grid" in out:
+        out["pose_grid"] = ints(out["pose_grid"], "pose_grid", (3,)).tolist()
+    if "start_poses" in out:
+        out["start_poses"] = ints(out["start_poses"], "start_poses", (None, 5))
+    if "ground_clearance" in out:
+        c = out["ground_clearance"]
+        if isinstance(c, bool) or not isinstance(c, (int, float)) or not (np.isfinite(c) and c > 0):
+            raise ValueError(f"scene settings {path}: ground_clearance must be a finite number of metres > 0, "
+                             f"got {c!r}")
+    for key in ("scene_box", "camera_box"):
+        if key in out:
+            out[key] = _box(out[key], key, path)
+    return out
+
+
 def _from_macarons(data: dict, path: Path) -> dict:
     """Convert the Macarons (Y-up) settings layout into the magijax layout (Z-up)."""
     try:
         sc, cam = data["scene"], data["camera"]
         out = {"up_axis": "y",
-               "scene_box": _box_y_up_to_z_up(sc["x_min"], sc["x_max"]),
-               "camera_box": _box_y_up_to_z_up(cam["x_min"], cam["x_max"])}
+               "scene_box": _box(_box_y_up_to_z_up(*_box([sc["x_min"], sc["x_max"]], "scene x_min / x_max", path)),
+                                 "scene x_min / x_max", path),
+               "camera_box": _box(_box_y_up_to_z_up(*_box([cam["x_min"], cam["x_max"]], "camera x_min / x_max",
+                                                         path)), "camera x_min / x_max", path)}
         nl, nw, nh = int(cam["pose_l"]), int(cam["pose_w"]), int(cam["pose_h"])
         if int(cam.get("pose_n_theta", 5)) != len(ELEVATIONS_DEG) or int(cam.get("pose_n_azim", 10)) != N_AZIMUTH:
             raise ValueError("only pose_n_theta = 5 and pose_n_azim = 10 are supported")
@@ -373,7 +431,32 @@ def clear_of_geometry(scene_like, points: np.ndarray, clearance: float) -> np.nd
 
 
 def derive_settings(mesh: trimesh.Trimesh, intersector, given: dict, seed: int = 0) -> dict:
-    """Fill every setting not in ``given`` from the mesh bounds (see the module docstring)."""
+    """Fill every setting not in ``given`` from the mesh bounds (see the module docstring).
+
+    The normals are not trusted blindly: a kind detected as indoor (not given) under which no pose-grid
+    cell lies inside a room is taken for an object with inverted normals, and the scene is derived as
+    outdoor instead, with a `SceneWarning`."""
+    if given.get("kind") is None and given.get("start_poses") is None:
+        kind = detect_kind(mesh, intersector, seed)
+        try:
+            return _derive(mesh, intersector, {**given, "kind": kind}, seed)
+        except _NoFreeCell:
+            if kind != "indoor":
+                raise
+        import warnings
+
+        warnings.warn("the mesh shows mostly back faces from outside (indoor), but no pose-grid cell lies inside "
+                      "a room: taken for an outdoor object with inverted normals (set \"kind\" in its settings "
+                      "JSON to decide)", SceneWarning, stacklevel=3)
+        return _derive(mesh, intersector, {**given, "kind": "outdoor"}, seed)
+    return _derive(mesh, intersector, given, seed)
+
+
+class _NoFreeCell(ValueError):
+    """No pose-grid cell of the camera box is clear of geometry."""
+
+
+def _derive(mesh: trimesh.Trimesh, intersector, given: dict, seed: int = 0) -> dict:
     out = dict(given)
     lo, hi = mesh.bounds
     scene_box = out.get("scene_box")
@@ -403,6 +486,13 @@ def derive_settings(mesh: trimesh.Trimesh, intersector, given: dict, seed: int =
     grid = np.asarray(out["pose_grid"], np.int64)
     if grid.shape != (3,) or np.any(grid < 1):
         raise ValueError(f"pose_grid must be 3 positive integers, got {out['pose_grid']}")
+    if int(np.prod(grid)) > MAX_GRID_CELLS:
+        raise ValueError(f"pose_grid {grid.tolist()} has {int(np.prod(grid))} positions, more than the "
+                         f"{MAX_GRID_CELLS} the action space holds in memory; use coarser cells")
+    reach = S  # the camera must see the scene: its box within one scene size of the scene box
+    if np.any(cam_box[0] > scene_box[1] + reach) or np.any(cam_box[1] < scene_box[0] - reach):
+        raise ValueError(f"camera_box {np.round(cam_box, 2).tolist()} is farther than one scene size "
+                         f"({S:.1f} m) from the scene_box {np.round(scene_box, 2).tolist()}; check its units / axes")
     if out.get("start_poses") is None:
         out["start_poses"] = _derive_starts(mesh, intersector, kind, cam_box, grid, scene_box, clearance, seed)
     starts = np.asarray(out["start_poses"], np.int64).reshape(-1, 5)
@@ -420,8 +510,10 @@ def _derive_starts(mesh, intersector, kind, cam_box, grid, scene_box, clearance,
     ok = clear_of_geometry((mesh, intersector, kind), pos, max(clearance, 0.25 * float(cell.min())))
     free = np.flatnonzero(ok)
     if len(free) == 0:
-        raise ValueError("no pose-grid cell of the camera box is clear of geometry; give camera_box / "
-                         "start_poses in the scene's settings JSON")
+        hint = (" Indoor cells must lie inside a room (walls, floor and ceiling all round, seen from their front "
+                "faces): for an object or building, set \"kind\": \"outdoor\"." if kind == "indoor" else "")
+        raise _NoFreeCell("no pose-grid cell of the camera box is clear of geometry; give camera_box / "
+                          f"start_poses in the scene's settings JSON.{hint}")
     rng = np.random.default_rng(seed)
     order = rng.permutation(free)
     centre = 0.5 * (scene_box[0] + scene_box[1])
@@ -445,6 +537,29 @@ def _derive_starts(mesh, intersector, kind, cam_box, grid, scene_box, clearance,
 # -------------------------------------------------------------------------------------------- load
 
 
+def _far_offset(mesh: trimesh.Trimesh) -> np.ndarray | None:
+    """The translation that brings a far-from-origin mesh home (its bounds' centre in x, y, its floor in
+    z), or None when the mesh is near enough (`FAR_FROM_ORIGIN_M`, and 10 extents)."""
+    lo, hi = mesh.bounds
+    centre = 0.5 * (lo + hi)
+    if np.linalg.norm(centre) <= max(FAR_FROM_ORIGIN_M, 10.0 * float(np.max(hi - lo))):
+        return None
+    return np.array([centre[0], centre[1], lo[2]])
+
+
+def _check_given_starts(mesh, intersector, s: dict, path) -> None:
+    """Refuse start poses from a settings file that lie inside geometry (or, indoors, outside every
+    room), naming them."""
+    box, grid = s["camera_box"], np.asarray(s["pose_grid"])
+    starts = s["start_poses"]
+    pos = box[0] + (starts[:, :3] + 0.5) * (box[1] - box[0]) / grid
+    ok = clear_of_geometry((mesh, intersector, s["kind"]), pos, 0.5 * s["ground_clearance"])
+    if not ok.all():
+        bad = starts[~ok].tolist()
+        raise ValueError(f"scene settings {path}: start_poses {bad} (at {np.round(pos[~ok], 2).tolist()} m) are "
+                         f"inside or within {0.5 * s['ground_clearance']:.2f} m of geometry; pick other grid cells")
+
+
 def load_scene(name_or_path: str | os.PathLike, scenes_dir: str | os.PathLike | None = None,
                seed: int = 0) -> Scene:
     """Load a scene by bundled name, by name in ``scenes_dir`` / ``$MAGIJAX_SCENES``, or from a mesh path.
@@ -460,28 +575,42 @@ def load_scene(name_or_path: str | os.PathLike, scenes_dir: str | os.PathLike | 
         if "camera" in raw and "scene" in raw:
             given, source = _from_macarons(raw, settings_path), "macarons"
         else:
-            given, source = dict(raw), "json"
-            for key in ("scene_box", "camera_box"):
-                if key in given:
-                    given[key] = _box(given[key], key, settings_path)
+            given, source = _check_settings(raw, settings_path), "json"
             if given.get("up_axis", "z") == "y":
                 for key in ("scene_box", "camera_box"):
                     if key in given:
                         given[key] = _box_y_up_to_z_up(*given[key])
-            elif given.get("up_axis", "z") != "z":
-                raise ValueError(f"up_axis in {settings_path} must be 'z' or 'y'")
     if given.get("up_axis") == "y":  # a proper rotation: face winding and normals stay consistent
         mesh.vertices = _y_up_to_z_up(mesh.vertices)
+    offset = _far_offset(mesh)
+    if offset is not None:
+        import warnings
+
+        mesh.apply_translation(-offset)
+        for key in ("scene_box", "camera_box"):
+            if key in given:
+                given[key] = given[key] - offset
+        warnings.warn(f"{path.name}: mesh centre {np.round(offset, 1).tolist()} m is far from the origin "
+                      f"(float32 poses and depths would lose precision); recentred by -offset, recorded in "
+                      f"settings['offset']", SceneWarning, stacklevel=2)
     scene_box = given.get("scene_box")
     if scene_box is not None and not np.any(np.all((mesh.vertices >= scene_box[0]) &
                                                    (mesh.vertices <= scene_box[1]), axis=1)):
         raise ValueError(f"scene_box of {settings_path} contains no vertex of {path}")
     intersector = make_intersector(mesh)
-    s = derive_settings(mesh, intersector, given, seed)
+    try:
+        s = derive_settings(mesh, intersector, given, seed)
+    except ValueError as e:
+        where = settings_path if settings_path is not None else path
+        raise ValueError(f"{where}: {e}") from None
+    if "start_poses" in given:  # derived starts are clear by construction; given ones are checked
+        _check_given_starts(mesh, intersector, s, settings_path)
     settings = {"kind": s["kind"], "scene_box": {"min": s["scene_box"][0].tolist(), "max": s["scene_box"][1].tolist()},
                 "camera_box": {"min": s["camera_box"][0].tolist(), "max": s["camera_box"][1].tolist()},
                 "pose_grid": [int(v) for v in s["pose_grid"]], "start_poses": s["start_poses"].tolist(),
                 "ground_clearance": s["ground_clearance"]}
+    if offset is not None:
+        settings["offset"] = offset.tolist()
     scene = Scene(name=path.stem, path=path, mesh=mesh,
                   kind=s["kind"], scene_box=s["scene_box"], camera_box=s["camera_box"],
                   grid_shape=tuple(int(v) for v in s["pose_grid"]), start_indices=s["start_poses"],

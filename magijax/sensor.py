@@ -17,6 +17,7 @@ import jax
 import numpy as np
 
 from .camera import Camera, depth_to_points
+from .checks import check_c2w
 from .scene import Scene, cast_rays, first_hits
 
 DEFAULT_MAX_RANGE_FRACTION = 3.0  # max range = this x S unless given
@@ -25,14 +26,8 @@ DEFAULT_ALBEDO = np.array([0.8, 0.8, 0.8])
 
 
 def _as_poses(c2w) -> tuple[np.ndarray, bool]:
-    c2w = np.asarray(c2w, np.float64)
-    if c2w.ndim not in (2, 3) or c2w.shape[-2:] != (4, 4):
-        raise ValueError(f"c2w must be [4, 4] or [B, 4, 4], got shape {c2w.shape}")
-    single = c2w.ndim == 2
-    c2w = c2w.reshape(-1, 4, 4)
-    if not np.all(np.isfinite(c2w)):
-        raise ValueError("c2w contains NaN or inf; a pose must be finite")
-    return c2w, single
+    c2w = np.asarray(check_c2w(c2w), np.float64)
+    return c2w.reshape(-1, 4, 4), c2w.ndim == 2
 
 
 def _face_albedo(scene: Scene) -> np.ndarray:

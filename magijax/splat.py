@@ -61,6 +61,7 @@ import jax
 import jax.numpy as jnp
 
 from .camera import NEAR, Camera  # NEAR: Gaussians with z <= NEAR are dropped
+from .checks import check_c2w, check_gaussians
 
 S_MIN = 0.3        # px; lower clamp on the screen radius (DESIGN allows at most 0.3 px for exact)
 ALPHA_MAX = 0.99   # per-Gaussian alpha clip
@@ -551,9 +552,13 @@ def render(g, cam: Camera, c2w, mode: str = DEFAULT_MODE, *, near: float = NEAR,
 
     Returns: `Render` (novelty, alpha, depth), each ``[H, W]`` float32. jit-able, vmap-able over any
     argument and reverse-mode differentiable (not forward-mode); mode, near, bins and capacities are
-    static (a new value compiles a new program). Raises ValueError for an unknown mode or a capacity < 1.
+    static (a new value compiles a new program). Raises ValueError for an unknown mode, a capacity < 1, a
+    ``c2w`` not of shape ``[4, 4]``, and (concrete inputs, `checks`) a non-rigid or non-finite ``c2w`` or
+    Gaussians with NaN, negative radii or opacity / novelty outside [0, 1].
     """
     _check_mode(mode)
+    check_c2w(c2w, "render's c2w", batched=False)
+    check_gaussians(g, "render's Gaussians")
     if int(n_bins) < 1:
         raise ValueError(f"n_bins must be >= 1, got {n_bins}")
     _capacities(cam, g.means.shape[-2], max_visible, max_fragments)  # fail early on bad capacities

@@ -120,3 +120,39 @@ def test_run_state_round_trip_and_mismatch(tmp_path):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     with pytest.raises(ValueError, match="another configuration"):
         T.load_run_state(path, params, opt_state, key, {"a": 2})
+
+
+class _Killed(BaseException):
+    """What a SIGKILL right after a checkpoint leaves: the files on disk, nothing else."""
+
+
+def test_killed_training_resumes_to_the_same_weights_and_a_stale_state_starts_over(tiny_data, tmp_path,
+                                                                                   monkeypatch, capsys):
+    graphdef, params = init_model(TINY, seed=3)
+    tcfg = T.TrainConfig(steps=6, batch_examples=2, queries_per_example=64, lr=1e-2, warmup=1,
+                         checkpoint_every_s=0.0)
+    ref, ref_hist = T.train(graphdef, params, TINY, tcfg, tiny_data, run_dir=tmp_path / "a", progress=False)
+    save = T.save_run_state
+
+    def save_then_die(path, p, o, step, *args):
+        save(path, p, o, step, *args)
+        if step == 3:
+            raise _Killed
+
+    monkeypatch.setattr(T, "save_run_state", save_then_die)
+    with pytest.raises(_Killed):
+        T.train(graphdef, params, TINY, tcfg, tiny_data, run_dir=tmp_path / "b", progress=False)
+    monkeypatch.setattr(T, "save_run_state", save)
+    got, hist = T.train(graphdef, params, TINY, tcfg, tiny_data, run_dir=tmp_path / "b", progress=False)
+    assert "resuming" in capsys.readouterr().out
+    for a, b in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(got)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert hist["loss"] == ref_hist["loss"] and hist["last_step"] == 6
+    # other training settings, or other data: the old state is set aside, training starts over and says why
+    other = T.TrainConfig(**{**tcfg.to_dict(), "lr": 5e-3})
+    T.train(graphdef, params, TINY, other, tiny_data, run_dir=tmp_path / "b", progress=False)
+    assert "was written with another train: training starts over" in capsys.readouterr().out
+    assert (tmp_path / "b" / "run_state.stale.npz").is_file()
+    flipped = dict(tiny_data, labels=1 - tiny_data["labels"])
+    T.train(graphdef, params, TINY, other, flipped, run_dir=tmp_path / "b", progress=False)
+    assert "another data" in capsys.readouterr().out

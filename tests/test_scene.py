@@ -102,14 +102,14 @@ def test_macarons_settings_layout_is_converted_from_y_up(tmp_path):
                            "start_positions": [[2, 1, 6, 1, 4], [4, 0, 4, 2, 3]]}}
     folder = tmp_path / "colosseum"
     folder.mkdir()
-    mesh = trimesh.creation.box(extents=[8.0, 2.0, 6.0])  # Y-up: 2 m tall along y
+    mesh = trimesh.creation.box(extents=[2.0, 2.0, 2.0])  # Y-up: 2 m tall along y, clear of both starts
     mesh.apply_translation([0.0, 0.0, 1.0])
     mesh.export(folder / "mesh.ply")
     (folder / "settings.json").write_text(json.dumps(settings))
     s = load_scene(folder)
     assert s.settings_source == "macarons"
     # (x, y, z)_Y-up -> (x, -z, y)_Z-up
-    np.testing.assert_allclose(s.mesh.bounds, [[-4, -4, -1], [4, 2, 1]], atol=1e-6)
+    np.testing.assert_allclose(s.mesh.bounds, [[-1, -2, -1], [1, 0, 1]], atol=1e-6)
     np.testing.assert_allclose(s.scene_box, [[-5, -4, -1], [5, 4, 2]])
     np.testing.assert_allclose(s.camera_box, [[-7, -7, 0], [7, 7, 4]])
     assert s.grid_shape == (7, 7, 4)

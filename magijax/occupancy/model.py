@@ -382,7 +382,7 @@ def load_checkpoint(path, expect: OccupancyConfig | None = None) -> tuple[Occupa
 
     Checks, each failing with a ValueError that names the file: the JSON parses and has the magijax format;
     its config matches ``expect`` (if given) and its own hash; the weights file's sha256 matches; the weights
-    have exactly the model's tree structure, shapes and dtypes.
+    have exactly the model's tree structure, shapes and dtypes, and are finite.
     Returns (config, graphdef, params, info).
     """
     info = read_checkpoint_info(path)
@@ -413,6 +413,10 @@ def load_checkpoint(path, expect: OccupancyConfig | None = None) -> tuple[Occupa
         if tuple(a.shape) != tuple(b.shape) or a.dtype != b.dtype:
             raise ValueError(f"occupancy checkpoint weights {wpath}: a tensor is {a.shape} {a.dtype}, the model "
                              f"expects {b.shape} {b.dtype}")
+    bad = [jax.tree_util.keystr(k) for k, a in jax.tree_util.tree_leaves_with_path(pure) if not np.all(np.isfinite(a))]
+    if bad:
+        raise ValueError(f"occupancy checkpoint weights {wpath} hold NaN or inf in {', '.join(bad[:3])}"
+                         f"{' ...' if len(bad) > 3 else ''}; the training run diverged: use an earlier checkpoint")
     params = jax.tree_util.tree_map(jnp.asarray, pure)
     state = nnx.State(abstract)
     nnx.replace_by_pure_dict(state, params)

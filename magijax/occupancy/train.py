@@ -19,6 +19,7 @@ jit-able, so that the planner can train and query in one compiled step.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import time
@@ -30,6 +31,7 @@ import numpy as np
 import optax
 from flax import nnx
 
+from ..version import code_version
 from . import features as F
 from .mapping import MapState, carving_labels, carving_probability, model_inputs
 from .model import OccupancyConfig, predict_logits
@@ -259,14 +261,25 @@ def save_run_state(path, params, opt_state, step: int, key, history: dict, meta:
     tmp.replace(path)
 
 
+class StaleRunState(ValueError):
+    """A run state written by another configuration (``differs``: the top-level meta keys that differ)."""
+
+    def __init__(self, message: str, differs: list[str]):
+        super().__init__(message)
+        self.differs = differs
+
+
 def load_run_state(path, params, opt_state, key, meta: dict):
     """Restore what `save_run_state` wrote into the structure of templates ``params, opt_state, key``.
-    Raises ValueError naming the file if it belongs to another configuration."""
+    Raises `StaleRunState` (a ValueError) naming the file and the differing parts if it belongs to another
+    configuration."""
     with np.load(path) as z:
         saved_meta = json.loads(bytes(z["meta"]).decode())
-        if saved_meta != json.loads(json.dumps(meta, sort_keys=True)):
-            raise ValueError(f"run state {path} was written by another configuration: {saved_meta} != {meta}; "
-                             f"delete it or use another run folder")
+        want = json.loads(json.dumps(meta, sort_keys=True))
+        if saved_meta != want:
+            differs = sorted(k for k in set(saved_meta) | set(want) if saved_meta.get(k) != want.get(k))
+            raise StaleRunState(f"run state {path} was written by another configuration (differs in "
+                                f"{', '.join(differs)}): {saved_meta} != {meta}", differs)
         treedef = jax.tree_util.tree_structure((params, opt_state, key))
         tmpl = jax.tree_util.tree_leaves((params, opt_state, key))
         leaves = [z[f"arr_{i}"] for i in range(len(tmpl))]
@@ -277,6 +290,17 @@ def load_run_state(path, params, opt_state, key, meta: dict):
         return params, opt_state, key, int(z["step"]), json.loads(bytes(z["history"]).decode())
 
 
+def data_digest(data: dict) -> str:
+    """SHA-256 of the training arrays the model sees (`_MODEL_KEYS`): a resumed run must train on the same
+    examples."""
+    h = hashlib.sha256()
+    for k in _MODEL_KEYS:
+        a = np.ascontiguousarray(np.asarray(data[k]))
+        h.update(f"{k}{a.dtype}{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
 def train(graphdef, params, cfg: OccupancyConfig, tcfg: TrainConfig, train_data: dict, val_data: dict | None = None,
           run_dir=None, progress: bool = True, time_budget_s: float | None = None):
     """Run (or resume) offline training. Returns (params, history).
@@ -284,6 +308,9 @@ def train(graphdef, params, cfg: OccupancyConfig, tcfg: TrainConfig, train_data:
     ``history``: ``step``, ``loss`` (EMA of the training BCE every 10 steps), ``val`` (list of
     {step, learned BCE / IoU}), ``wall_s`` (training time, excluding data generation, summed over resumes).
     ``time_budget_s`` stops early (cleanly, with a checkpoint) once that much wall time has been used.
+    ``run_dir``: where the whole state is checkpointed (``run_state.npz``, atomic) and resumed from; a state
+    written with another model or training config, code version or training data is set aside
+    (``run_state.stale.npz``) and training starts over, saying why.
     """
     from tqdm import tqdm
 
@@ -292,10 +319,18 @@ def train(graphdef, params, cfg: OccupancyConfig, tcfg: TrainConfig, train_data:
     key = jax.random.PRNGKey(tcfg.seed)
     history = {"step": [], "loss": [], "val": [], "wall_s": 0.0}
     start = 0
-    meta = {"model": cfg.to_dict(), "train": tcfg.to_dict()}
+    meta = {"model": cfg.to_dict(), "train": tcfg.to_dict(), "code": code_version(),
+            "data": data_digest(train_data)}
     state_path = None if run_dir is None else Path(run_dir) / "run_state.npz"
     if state_path is not None and state_path.exists():
-        params, opt_state, key, start, history = load_run_state(state_path, params, opt_state, key, meta)
+        try:
+            params, opt_state, key, start, history = load_run_state(state_path, params, opt_state, key, meta)
+            print(f"resuming {state_path} at step {start} of {tcfg.steps}", flush=True)
+        except StaleRunState as e:
+            stale = state_path.with_name("run_state.stale.npz")
+            state_path.replace(stale)
+            print(f"{state_path} was written with another {', '.join(e.differs)}: training starts over (the old "
+                  f"state is kept as {stale.name})", flush=True)
     step_fn = make_train_step(graphdef, cfg, tcfg, optimizer)
     data = {k: jnp.asarray(train_data[k]) for k in _MODEL_KEYS}
     val_idx = None
