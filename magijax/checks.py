@@ -11,6 +11,7 @@ Gaussians from `Gaussians.from_proxies` and the occupancy map).
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 RIGID_TOLERANCE = 1e-3  # |R^T R - I| and |det R - 1|, elementwise: float32 poses built from angles are ~1e-7
@@ -46,6 +47,13 @@ def check_c2w(c2w, name: str = "c2w", batched: bool = True):
     return c2w
 
 
+@jax.jit
+def _stats(a):
+    """(all finite, min, max) of a device array, computed on its device: three scalars cross to the host,
+    not the array."""
+    return jnp.all(jnp.isfinite(a)), jnp.min(a), jnp.max(a)
+
+
 def check_gaussians(g, name: str = "Gaussians"):
     """``g`` unchanged, refused when (concrete) a field holds NaN / inf, a radius is negative, or an opacity
     or novelty lies outside [0, 1]."""
@@ -58,11 +66,18 @@ def check_gaussians(g, name: str = "Gaussians"):
         v = getattr(g, k)
         if not is_concrete(v):
             continue
-        a = np.asarray(v)
-        if not np.all(np.isfinite(a)):
+        if np.size(v) == 0:
+            continue
+        if isinstance(v, jax.Array):  # on its device (also when a traced function closes over it)
+            with jax.ensure_compile_time_eval():
+                finite, lo, hi = (np.asarray(x) for x in _stats(v))
+        else:
+            a = np.asarray(v)
+            finite, lo, hi = np.all(np.isfinite(a)), np.nanmin(a) if a.size else 0, np.nanmax(a) if a.size else 0
+        if not finite:
             raise ValueError(f"{name}.{k} holds NaN or inf")
-        if k == "radii" and a.size and a.min() < 0:
-            raise ValueError(f"{name}.radii must be >= 0 metres, got a minimum of {a.min():.3g}")
-        if k in ("opacity", "novelty") and a.size and (a.min() < 0 or a.max() > 1):
-            raise ValueError(f"{name}.{k} must lie in [0, 1], got values in [{a.min():.3g}, {a.max():.3g}]")
+        if k == "radii" and lo < 0:
+            raise ValueError(f"{name}.radii must be >= 0 metres, got a minimum of {lo:.3g}")
+        if k in ("opacity", "novelty") and (lo < 0 or hi > 1):
+            raise ValueError(f"{name}.{k} must lie in [0, 1], got values in [{lo:.3g}, {hi:.3g}]")
     return g

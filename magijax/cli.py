@@ -78,7 +78,15 @@ def cmd_capture(args) -> int:
             plt.imsave(tmp / f"rgb_{k:02d}.png", np.clip(rgb[k], 0, 1))
             plt.imsave(tmp / f"depth_{k:02d}.png", depth[k], cmap="viridis")
             print(f"view {k}: {int((depth[k] > 0).sum())} hits, coverage {coverage[-1]:.4f}")
-        write_point_cloud(tmp / "reconstruction.ply", np.concatenate(points))
+        cloud = np.concatenate(points)
+        if len(cloud) == 0:
+            import warnings
+
+            from .scene import SceneWarning
+
+            warnings.warn(f"{scene.name}: no start view hit the mesh: coverage 0 and an empty reconstruction; "
+                          "check the camera box and start poses against the mesh", SceneWarning, stacklevel=2)
+        write_point_cloud(tmp / "reconstruction.ply", cloud)
         metrics = {"scene": scene.name, "kind": scene.kind, "views": len(poses), "height": cam.height,
                    "width": cam.width, "coverage": coverage, "final_coverage": coverage[-1],
                    "c2w": poses.tolist(), "settings": scene.settings, "wall_s": time.perf_counter() - t0}
@@ -136,7 +144,7 @@ def cmd_grid(args) -> int:
     try:
         records = run_grid_from(args, specs)
     except SystemExit as e:  # its one-line error is printed
-        return int(e.code)
+        return e.code if isinstance(e.code, int) else 2
     print("| scene | policy | seed | start | N_b | N_d | N_f | AUC | final coverage | refused |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for m in records:
@@ -215,9 +223,8 @@ def main(argv=None) -> int:
         print(f"magijax: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        out = getattr(args, "out", None)
-        print(f"magijax: interrupted{f'; {out} left as it was' if out and args.command != 'grid' else ''}",
-              file=sys.stderr)
+        print("magijax: interrupted" + ("" if args.command in ("grid", "scenes") else
+                                        "; the output folder was left as it was"), file=sys.stderr)
         return 130
     finally:
         warnings.formatwarning = plain

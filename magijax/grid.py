@@ -71,13 +71,6 @@ def _file_digest(path: Path) -> str:
 _PROVENANCE = {"code": "code version", "checkpoint_sha256": "checkpoint", "scene_file": "scene file"}
 
 
-def _settings_key(decided: dict) -> str:
-    """The digest of ``decided`` without its provenance (code, checkpoint, mesh file digest): equal for one
-    episode made by other code or from another checkpoint or mesh file."""
-    rest = {k: v for k, v in decided.items() if k not in _PROVENANCE}
-    return hashlib.sha256(json.dumps(rest, sort_keys=True).encode()).hexdigest()
-
-
 def _scene_identity(scene: str, cache: dict) -> dict:
     """Name and mesh digest of a scene given by name or path (digest of its file and settings JSON)."""
     if scene not in cache:
@@ -86,10 +79,12 @@ def _scene_identity(scene: str, cache: dict) -> dict:
         s = load_scene(scene)
         digest = None
         if s.path is not None:
+            from .scene import settings_file
+
             path = Path(s.path)
             digest = _file_digest(path)
-            side = path.with_suffix(".json")
-            if side.is_file():
+            side = settings_file(path)  # the settings file load_scene read, whichever layout
+            if side is not None:
                 digest = hashlib.sha256((digest + _file_digest(side)).encode()).hexdigest()
         cache[scene] = {"name": s.name, "mesh_sha256": digest, "starts": len(s.start_indices)}
     return cache[scene]
@@ -274,27 +269,55 @@ def _ray_results(batches, address: str, cpus_per_task: float, max_sizes=None):
             ray.cancel(r, force=True)
 
 
+def _flat(decided: dict) -> dict:
+    """``decided`` with its config fields as ``config.<field>`` keys."""
+    out = {k: v for k, v in decided.items() if k != "config"}
+    out.update({f"config.{k}": v for k, v in (decided.get("config") or {}).items()})
+    return out
+
+
 def rerun_reasons(out: str | os.PathLike, todo: list[dict]) -> dict[str, int]:
-    """Why the pending jobs run: for each, the provenance (`_PROVENANCE`: code version, checkpoint, scene
-    file) in which the result of the same episode already in ``out`` differs, or "new" where ``out`` holds
-    none. Returns counts by reason."""
+    """Why the pending jobs run, counted by reason. For each, the results in ``out`` of the same scene,
+    policy, seed and start (its file-name prefix) are compared with it: none, "new"; the nearest (fewest
+    differing keys of ``decided``) differs only in provenance, "changed code version" / "checkpoint" /
+    "scene file"; else "other steps / settings than <keys>" (a new cell beside others, or a resume with
+    other settings); results written before ``decided`` was recorded, "older result without its
+    settings"."""
     root = Path(out) / RESULTS
-    found: dict = {}
-    for folder in {Path(j["name"]).parent for j in todo}:
-        for f in (root / folder).glob("*.json") if (root / folder).is_dir() else ():
-            try:
-                decided = json.loads(f.read_text()).get("decided")
-            except (OSError, json.JSONDecodeError, UnicodeDecodeError, AttributeError):
-                continue
-            if isinstance(decided, dict):
-                found.setdefault(_settings_key(decided), []).append(decided)
     reasons: dict[str, int] = {}
+    seen: dict = {}  # file -> its decided (each file read once)
+
+    def decided_of(f):
+        if f not in seen:
+            try:
+                seen[f] = json.loads(f.read_text()).get("decided")
+            except (OSError, json.JSONDecodeError, UnicodeDecodeError, AttributeError):
+                seen[f] = False
+        return seen[f]
+
     for j in todo:
-        old = found.get(_settings_key(j["decided"]))
-        why = "new"
-        if old:
-            diff = [label for k, label in _PROVENANCE.items() if old[-1].get(k) != j["decided"][k]]
-            why = "changed " + " and ".join(diff) if diff else "new"
+        name = Path(j["name"])
+        prefix = name.name.rsplit("_", 1)[0] + "_"
+        near = None
+        legacy = False
+        for f in sorted((root / name.parent).glob(prefix + "*.json")) if (root / name.parent).is_dir() else ():
+            decided = decided_of(f)
+            if decided is False:
+                continue
+            if not isinstance(decided, dict):
+                legacy = True
+                continue
+            a, b = _flat(decided), _flat(j["decided"])
+            diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+            if near is None or len(diff) < len(near):
+                near = diff
+        if near is None:
+            why = "older result without its settings" if legacy else "new"
+        elif set(near) <= set(_PROVENANCE):
+            why = "changed " + " and ".join(_PROVENANCE[k] for k in _PROVENANCE if k in near)
+        else:
+            keys = [k for k in near if k not in _PROVENANCE]
+            why = "other " + ", ".join(keys[:3]) + (" ..." if len(keys) > 3 else "") + " than a result there"
         reasons[why] = reasons.get(why, 0) + 1
     return reasons
 
@@ -405,9 +428,16 @@ def add_grid_arguments(parser) -> None:
 
 def run_grid_from(args, specs: list[dict], max_sizes: tuple[int, int] | None = None) -> list[dict]:
     """`run_grid` with the flags of `add_grid_arguments` (and --out, --steps, --preset); Ctrl-C exits 130."""
-    if args.workers < 1:
-        raise SystemExit("--workers must be >= 1")
+    from .report import check_out
+
     try:
+        if args.workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {args.workers}")
+        if args.batch_size < 1:
+            raise ValueError(f"--batch-size must be >= 1, got {args.batch_size}")
+        if args.steps < 1:
+            raise ValueError(f"--steps must be >= 1, got {args.steps}")
+        check_out(args.out, staged=False)
         return run_grid(specs, args.out, steps=args.steps, preset=args.preset, batch_size=args.batch_size,
                         workers=args.workers, pin=args.pin, ray=args.ray, cpus_per_task=args.cpus_per_task,
                         max_sizes=max_sizes)

@@ -57,7 +57,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from .actions import NO_ACTION, ActionSpace, legal_moves
+from .actions import NO_ACTION, ActionSpace, DroneGrid, DronePose, Wheeled, WheeledPose, legal_moves
 from .camera import Camera
 from .checks import check_gaussians
 from .gain import coverage_gain, gain_contribution, mark_observed
@@ -576,9 +576,12 @@ def beam_search(g, cam: Camera, start, space: ActionSpace, n_beams=10, horizon=1
     check_gaussians(g, "beam_search's Gaussians")
     if not isinstance(space, ActionSpace):
         raise ValueError(f"space must be an ActionSpace (drone_grid(...), wheeled(...)), got {type(space).__name__}")
-    if isinstance(start, (np.ndarray, jax.Array, list, tuple)) and np.shape(start)[-2:] == (4, 4):
-        raise ValueError(f"start must be a pose state of the space (space.state(...)), got an array of shape "
-                         f"{list(np.shape(start))}: a c2w is not a state; find its grid index first")
+    want = {DroneGrid: DronePose, Wheeled: WheeledPose}.get(type(space))
+    shape = np.shape(start) if isinstance(start, (np.ndarray, jax.Array, list, tuple)) else None
+    if (want is not None and not isinstance(start, want)) or (shape is not None and shape[-2:] == (4, 4)):
+        what = type(start).__name__ if shape is None else f"an array of shape {list(shape)}"
+        raise ValueError(f"start must be a pose state of the space (space.state(...)), got {what}"
+                         f"{': a c2w is not a state' if shape is not None and shape[-2:] == (4, 4) else ''}")
     if not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(start)):
         if not bool(space.contains(start)):
             raise ValueError(f"start pose {start} is outside the action space (its grid / camera box)")

@@ -98,31 +98,59 @@ def write_point_cloud(path: Path, points: np.ndarray) -> None:
     trimesh.PointCloud(pts).export(str(path))
 
 
-def check_out(out: str | os.PathLike, flag: str = "--out") -> Path:
-    """The output folder ``out``, checked before any work: not an existing file, and its parent folder
-    writable (a test file is created and removed). Raises ValueError naming the flag."""
-    out = Path(out)
+MARKER = "metrics.json"  # what every episode / capture output folder holds: a folder with it is ours to replace
+
+
+def check_out(out: str | os.PathLike, flag: str = "--out", staged: bool = True) -> Path:
+    """The output folder ``out`` (absolute, symlinks resolved), checked before any work: not a file, not the
+    current folder or one above it, and writable. ``staged`` (an episode's or a capture's folder, replaced
+    whole by `staged_folder`): an existing non-empty ``out`` must be an earlier output (it holds
+    ``metrics.json``), so that replacing it never deletes files of anything else, and its parent must be
+    writable (the new folder is staged beside it). Raises ValueError naming the flag and the fix."""
+    out = Path(out).expanduser().resolve()
     if out.exists() and not out.is_dir():
         raise ValueError(f"{flag} {out} is a file; name a folder")
-    parent = out.absolute().parent
+    if out == Path.cwd().resolve() or out in Path.cwd().resolve().parents:
+        raise ValueError(f"{flag} {out} is the current folder or holds it; name a folder inside it")
+    if staged and out.is_dir() and any(out.iterdir()) and not (out / MARKER).is_file():
+        raise ValueError(f"{flag} {out} holds files that are not an earlier output (no {MARKER}); it would be "
+                         "replaced whole: name a new or empty folder")
+    target = out.parent if staged or not out.exists() else out
     try:
-        parent.mkdir(parents=True, exist_ok=True)
-        probe = parent / f".{out.name}.probe-{os.getpid()}"
+        target.mkdir(parents=True, exist_ok=True)
+        probe = target / f".{out.name}.probe-{os.getpid()}"
         probe.write_text("")
         probe.unlink()
         if out.is_dir() and not os.access(out, os.W_OK | os.X_OK):
             raise PermissionError(f"cannot write into {out}")
     except OSError as e:
-        raise ValueError(f"{flag} {out} is not writable ({e.strerror or e}); choose another folder") from None
+        raise ValueError(f"{flag} {out} is not writable ({e.strerror or e}"
+                         f"{'; its parent folder must be writable too' if staged else ''}); choose another folder") from None
     return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 @contextlib.contextmanager
 def staged_folder(out: str | os.PathLike):
     """Yield a fresh temporary folder beside ``out``; on success it replaces ``out`` whole (the old folder,
     if any, is renamed aside first and removed after), so ``out`` never mixes files of two runs and a run
-    killed while writing leaves ``out`` as it was. On an exception the temporary folder is removed."""
-    out = Path(out)
+    killed while writing leaves ``out`` as it was. On an exception the temporary folder is removed; those a
+    killed run left are removed by the next run. Call `check_out` first: it refuses an ``out`` holding
+    anything but an earlier output."""
+    out = Path(out).expanduser().resolve()
+    for stale in out.parent.glob(f".{out.name}.partial-*"):  # left by a killed run
+        pid = stale.name.rpartition("-")[2]
+        if pid.isdigit() and not _alive(int(pid)):
+            shutil.rmtree(stale, ignore_errors=True)
     tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)

@@ -70,7 +70,8 @@ N_START_POSES = 5
 CAMERA_MARGIN_FRACTION = 0.2     # outdoor camera box grows the scene box by this fraction of S
 CLEARANCE_FRACTION = 0.02        # ground clearance / indoor wall margin as a fraction of S ...
 MIN_CLEARANCE_M = 0.5            # ... but at least this many metres
-SETTINGS_KEYS = ("kind", "up_axis", "scene_box", "camera_box", "pose_grid", "start_poses", "ground_clearance")
+SETTINGS_KEYS = ("kind", "up_axis", "scene_box", "camera_box", "pose_grid", "start_poses", "ground_clearance",
+                 "offset", "description", "comment")  # the last two are free text, ignored
 MAX_GRID_CELLS = 32_768          # pose-grid positions (x 50 orientations); the action space's tables scale with it
 FAR_FROM_ORIGIN_M = 1_000.0      # a mesh whose centre is farther than this (and 10 extents) is recentred:
                                  # float32 poses and depths lose centimetres at 1e6 m
@@ -236,7 +237,9 @@ def read_mesh(path: Path) -> trimesh.Trimesh:
     return mesh
 
 
-def _settings_file(mesh_path: Path) -> Path | None:
+def settings_file(mesh_path: Path) -> Path | None:
+    """The settings JSON `load_scene` reads for a mesh (``<stem>.json``, ``<stem>_settings.json``, then
+    ``settings.json``), or None."""
     for cand in (mesh_path.with_suffix(".json"), mesh_path.with_name(mesh_path.stem + "_settings.json"),
                  mesh_path.with_name("settings.json")):
         if cand.is_file():
@@ -265,15 +268,20 @@ def _check_settings(data: dict, path: Path) -> dict:
         said = ", ".join(f"{k!r}" + (f" (did you mean {h[0]!r}?)" if h else "") for k, h in hints.items())
         raise ValueError(f"scene settings {path}: unknown field {said}; the fields are {', '.join(SETTINGS_KEYS)}")
 
+    def integral(v) -> bool:
+        return (isinstance(v, int) and not isinstance(v, bool)) or (isinstance(v, float) and v.is_integer())
+
     def ints(value, what, shape):
         a = np.asarray(value, dtype=object)
+        if shape == (None, 5) and a.ndim == 1:  # one start pose
+            a = a.reshape(1, -1)
         if a.ndim != len(shape) or any(n is not None and a.shape[i] != n for i, n in enumerate(shape)) or \
-                a.size == 0 or not all(isinstance(v, int) and not isinstance(v, bool) for v in a.ravel()):
+                a.size == 0 or not all(integral(v) for v in a.ravel()):
             want = "3 integers [nx, ny, nz]" if shape == (3,) else "a list of [ix, iy, iz, i_elev, i_azim] integer lists"
             raise ValueError(f"scene settings {path}: {what} must be {want}, got {value!r}")
-        return np.asarray(value, np.int64)
+        return a.astype(np.float64).astype(np.int64)
 
-    out = dict(data)
+    out = {k: v for k, v in data.items() if v is not None and k not in ("description", "comment")}  # null: derive
     if "kind" in out and out["kind"] not in ("outdoor", "indoor"):
         raise ValueError(f"scene settings {path}: kind must be 'outdoor' or 'indoor', got {out['kind']!r}")
     if "up_axis" in out and out["up_axis"] not in ("z", "y"):
@@ -290,6 +298,12 @@ def _check_settings(data: dict, path: Path) -> dict:
     for key in ("scene_box", "camera_box"):
         if key in out:
             out[key] = _box(out[key], key, path)
+    if "offset" in out:
+        o = np.asarray(out["offset"], dtype=object)
+        if o.shape != (3,) or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
+                                      for v in o):
+            raise ValueError(f"scene settings {path}: offset must be 3 finite numbers (metres), got {out['offset']!r}")
+        out["offset"] = o.astype(np.float64)
     return out
 
 
@@ -568,7 +582,7 @@ def load_scene(name_or_path: str | os.PathLike, scenes_dir: str | os.PathLike | 
     """
     path = find_scene(name_or_path, scenes_dir)
     mesh = read_mesh(path)
-    settings_path = _settings_file(path)
+    settings_path = settings_file(path)
     given, source = {}, "derived"
     if settings_path is not None:
         raw = _read_settings(settings_path)
@@ -582,8 +596,10 @@ def load_scene(name_or_path: str | os.PathLike, scenes_dir: str | os.PathLike | 
                         given[key] = _box_y_up_to_z_up(*given[key])
     if given.get("up_axis") == "y":  # a proper rotation: face winding and normals stay consistent
         mesh.vertices = _y_up_to_z_up(mesh.vertices)
-    offset = _far_offset(mesh)
-    if offset is not None:
+    offset = given.pop("offset", None)
+    if offset is not None:  # given (e.g. the settings a recentred scene recorded): boxes are in its frame already
+        mesh.apply_translation(-offset)
+    elif (offset := _far_offset(mesh)) is not None:
         import warnings
 
         mesh.apply_translation(-offset)

@@ -3,6 +3,7 @@ fix); outputs are never lost or mixed; resumes know their settings. One test per
 (docs/foundation.md, "Bad input")."""
 
 import json
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -184,8 +185,10 @@ def test_capture_depth_refuses_non_rigid_poses(tmp_path):
 
 def test_beam_search_start_must_be_a_state():
     space = drone_grid(np.zeros(3), np.full(3, 10.0), shape=(3, 3, 3))
-    with pytest.raises(ValueError, match="start must be a pose state of the space .*shape \\[4, 4\\]: a c2w is not"):
-        beam_search(gaussians(), Camera.from_fov(12, 16, 60.0), POSE, space, 2, 2, d_th=5.0, tolerance=0.1)
+    for start, says in [(POSE, "an array of shape \\[4, 4\\]: a c2w is not a state"),
+                        (np.array([1, 1, 1, 2, 0]), "an array of shape \\[5\\]"), ((1, 1, 1, 2, 0), "an array of shape \\[5\\]")]:
+        with pytest.raises(ValueError, match="start must be a pose state of the space \\(space.state\\(...\\)\\), got " + says):
+            beam_search(gaussians(), Camera.from_fov(12, 16, 60.0), start, space, 2, 2, d_th=5.0, tolerance=0.1)
 
 
 @pytest.mark.parametrize("field, value, says", [
@@ -279,6 +282,10 @@ def test_a_scene_where_nothing_is_hit_gives_empty_outputs_and_a_warning(tmp_path
     assert m["coverage"] == [0.0, 0.0] and m["final_coverage"] == 0.0
     assert "element vertex 0" in (out / "reconstruction.ply").read_text()
     assert (out / "coverage.png").stat().st_size > 0 and (out / "trajectory.png").stat().st_size > 0
+    with pytest.warns(SceneWarning, match="away: no start view hit the mesh"):
+        assert main(["capture", "--scene", str(path), "--height", "8", "--width", "8", "--samples", "100",
+                     "--out", str(tmp_path / "cap")]) == 0
+    assert "element vertex 0" in (tmp_path / "cap" / "reconstruction.ply").read_text()
 
 
 # --------------------------------------------------------------------------------- settings-aware resume
@@ -295,8 +302,12 @@ def test_a_resume_reruns_only_what_other_settings_or_code_made_and_says_why(tmp_
     fake = {"fingerprint": job["fingerprint"], "decided": job["decided"], "auc": 0.5}
     grid.write_atomic(tmp_path / grid.RESULTS / job["name"], json.dumps(fake))
     assert grid.load_records(tmp_path, [job]) == [fake]  # the same episode: kept
-    for other, why in [(dict(steps=4), "new"), (dict(preset="paper"), "new")]:
-        j = grid.resolve_jobs(spec, other.get("steps", 3), other.get("preset", "tiny"))[0]
+    for other, why in [(dict(steps=4), "other steps than a result there"),
+                       (dict(preset="paper"), "other config.horizon, config.n_beams, config.n_proxies ... "
+                                              "than a result there"),
+                       (dict(seed=1), "new")]:
+        j = grid.resolve_jobs([dict(spec[0], seed=other.get("seed", 0))], other.get("steps", 3),
+                              other.get("preset", "tiny"))[0]
         assert grid.load_records(tmp_path, [j]) == [None] and grid.rerun_reasons(tmp_path, [j]) == {why: 1}
     from magijax import version
 
@@ -327,4 +338,83 @@ def test_ctrl_c_in_explore_ends_with_one_line(capsys, tmp_path, monkeypatch):
     out = tmp_path / "o"
     assert main(["explore", "--scene", "arch_bridge_5span", "--preset", "tiny", "--quiet", "--out", str(out)]) == 130
     err = capsys.readouterr().err
-    assert err == f"magijax: interrupted; {out} left as it was\n" and not out.exists()
+    assert err == "magijax: interrupted; the output folder was left as it was\n" and not out.exists()
+
+
+def test_the_fingerprint_follows_the_settings_file_load_scene_reads(tmp_path):
+    """magijax layout (<stem>.json) and Macarons layout (settings.json in the scene's folder): an edit of the
+    settings file is another scene file, and a resume says so."""
+    from magijax import grid
+
+    write_mesh(tmp_path, cube(), "c", settings={"pose_grid": [5, 5, 3]})
+    folder = tmp_path / "mac"
+    folder.mkdir()
+    cube().export(folder / "mesh.ply")
+    mac = {"scene": {"x_min": [-5, 0, -5], "x_max": [5, 10, 5]},
+           "camera": {"x_min": [-9, 1, -9], "x_max": [9, 14, 9], "pose_l": 3, "pose_w": 3, "pose_h": 3,
+                      "start_positions": [[0, 0, 0, 2, 0]]}}
+    (folder / "settings.json").write_text(json.dumps(mac))
+    for scene, edit in [(str(tmp_path / "c.ply"), lambda: (tmp_path / "c.json").write_text('{"pose_grid": [6, 5, 3]}')),
+                        (str(folder), lambda: (folder / "settings.json").write_text(
+                            json.dumps({**mac, "camera": {**mac["camera"], "start_positions": [[2, 0, 2, 2, 5]]}})))]:
+        spec = [dict(scene=scene, policy="random", seed=0, start=0)]
+        job = grid.resolve_jobs(spec, 3, "tiny")[0]
+        grid.write_atomic(tmp_path / "g" / grid.RESULTS / job["name"],
+                          json.dumps({"fingerprint": job["fingerprint"], "decided": job["decided"]}))
+        edit()
+        again = grid.resolve_jobs(spec, 3, "tiny")[0]
+        assert again["fingerprint"] != job["fingerprint"]
+        assert grid.rerun_reasons(tmp_path / "g", [again]) == {"changed scene file": 1}
+
+
+def test_grid_flags_and_out_are_checked_with_one_line(capsys, tmp_path):
+    specs = tmp_path / "grid.json"
+    specs.write_text(json.dumps([dict(scene="arch_bridge_5span", policy="random", seed=0)]))
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    base = ["grid", "--specs", str(specs), "--preset", "tiny", "--steps", "2"]
+    assert "--out " + str(afile) + " is a file" in one_line_error(capsys, base + ["--out", str(afile)])
+    assert "--workers must be >= 1, got 0" in one_line_error(capsys, base + ["--out", str(tmp_path / "g"), "--workers", "0"])
+    assert "--batch-size must be >= 1" in one_line_error(capsys, base + ["--out", str(tmp_path / "g"), "--batch-size", "0"])
+
+
+def test_out_never_replaces_a_folder_that_is_not_an_earlier_output(capsys, tmp_path, monkeypatch):
+    mine = tmp_path / "results"
+    (mine / "earlier_run").mkdir(parents=True)
+    (mine / "notes.txt").write_text("keep me")
+    argv = ["capture", "--scene", "arch_bridge_5span", "--height", "8", "--width", "8", "--samples", "100"]
+    assert "holds files that are not an earlier output" in one_line_error(capsys, argv + ["--out", str(mine)])
+    assert (mine / "notes.txt").read_text() == "keep me" and (mine / "earlier_run").is_dir()
+    monkeypatch.chdir(mine)
+    assert "is the current folder or holds it" in one_line_error(capsys, argv + ["--out", "."])
+    assert "is the current folder or holds it" in one_line_error(capsys, argv + ["--out", ".."])
+    # an earlier output is replaced whole; a partial folder a killed run left is cleaned up
+    out = tmp_path / "cap"
+    (tmp_path / ".cap.partial-999999999").mkdir()
+    assert main(argv + ["--out", str(out)]) == 0
+    (out / "stale_extra.png").write_text("from another run")
+    assert main(argv + ["--out", str(out)]) == 0
+    assert not (out / "stale_extra.png").exists() and (out / "metrics.json").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cap", "results"]
+
+
+def test_settings_json_conveniences_and_the_recorded_offset_load_back(tmp_path):
+    """null means "derive it", integral floats and one flat start pose are accepted, description / comment are
+    free text; the settings a recentred scene records load back to the same scene, with no second shift."""
+    plain = load_scene(write_mesh(tmp_path, cube(), "plain"))
+    s = load_scene(write_mesh(tmp_path, cube(), "lenient", settings={
+        "kind": None, "pose_grid": [float(v) for v in plain.grid_shape], "start_poses": plain.start_indices[0].tolist(),
+        "description": "a cube", "comment": "test"}))
+    assert s.kind == plain.kind and s.grid_shape == plain.grid_shape
+    np.testing.assert_array_equal(s.start_indices, plain.start_indices[:1])
+    far_mesh = cube()
+    far_mesh.apply_translation((5e5, 5e5, 0.0))
+    with pytest.warns(SceneWarning):
+        far = load_scene(write_mesh(tmp_path, far_mesh, "far"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no second recentring
+        back = load_scene(write_mesh(tmp_path, far_mesh, "far_again", settings=far.settings))
+    np.testing.assert_allclose(back.camera_box, far.camera_box)
+    np.testing.assert_allclose(back.mesh.bounds, far.mesh.bounds)
+    np.testing.assert_array_equal(back.start_indices, far.start_indices)
+    assert back.settings == far.settings
