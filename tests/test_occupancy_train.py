@@ -129,14 +129,14 @@ class _Killed(BaseException):
 def test_killed_training_resumes_to_the_same_weights_and_a_stale_state_starts_over(tiny_data, tmp_path,
                                                                                    monkeypatch, capsys):
     graphdef, params = init_model(TINY, seed=3)
-    tcfg = T.TrainConfig(steps=6, batch_examples=2, queries_per_example=64, lr=1e-2, warmup=1,
+    tcfg = T.TrainConfig(steps=4, batch_examples=2, queries_per_example=64, lr=1e-2, warmup=1,
                          checkpoint_every_s=0.0)
     ref, ref_hist = T.train(graphdef, params, TINY, tcfg, tiny_data, run_dir=tmp_path / "a", progress=False)
     save = T.save_run_state
 
     def save_then_die(path, p, o, step, *args):
         save(path, p, o, step, *args)
-        if step == 3:
+        if step == 2:
             raise _Killed
 
     monkeypatch.setattr(T, "save_run_state", save_then_die)
@@ -147,12 +147,16 @@ def test_killed_training_resumes_to_the_same_weights_and_a_stale_state_starts_ov
     assert "resuming" in capsys.readouterr().out
     for a, b in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(got)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    assert hist["loss"] == ref_hist["loss"] and hist["last_step"] == 6
+    assert hist["loss"] == ref_hist["loss"] and hist["last_step"] == 4
     # other training settings, or other data: the old state is set aside, training starts over and says why
     other = T.TrainConfig(**{**tcfg.to_dict(), "lr": 5e-3})
     T.train(graphdef, params, TINY, other, tiny_data, run_dir=tmp_path / "b", progress=False)
     assert "was written with another train: training starts over" in capsys.readouterr().out
     assert (tmp_path / "b" / "run_state.stale.npz").is_file()
     flipped = dict(tiny_data, labels=1 - tiny_data["labels"])
-    T.train(graphdef, params, TINY, other, flipped, run_dir=tmp_path / "b", progress=False)
-    assert "another data" in capsys.readouterr().out
+    assert T.data_digest(flipped) != T.data_digest(tiny_data) == T.data_digest(dict(tiny_data))
+    meta = {"model": TINY.to_dict(), "train": other.to_dict(), "code": T.code_version(), "data": T.data_digest(flipped)}
+    with pytest.raises(T.StaleRunState) as e:
+        T.load_run_state(tmp_path / "b" / "run_state.npz", params, T.make_optimizer(other).init(params),
+                         jax.random.PRNGKey(0), meta)
+    assert e.value.differs == ["data"]

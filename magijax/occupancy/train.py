@@ -19,6 +19,7 @@ jit-able, so that the planner can train and query in one compiled step.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -290,6 +291,13 @@ def load_run_state(path, params, opt_state, key, meta: dict):
         return params, opt_state, key, int(z["step"]), json.loads(bytes(z["history"]).decode())
 
 
+@functools.lru_cache(maxsize=8)
+def _train_step(graphdef, cfg: OccupancyConfig, tcfg: TrainConfig):
+    """(optimizer, jitted step) of a configuration, built once per process (a resumed run compiles nothing)."""
+    optimizer = make_optimizer(tcfg)
+    return optimizer, make_train_step(graphdef, cfg, tcfg, optimizer)
+
+
 def data_digest(data: dict) -> str:
     """SHA-256 of the training arrays the model sees (`_MODEL_KEYS`): a resumed run must train on the same
     examples."""
@@ -314,7 +322,7 @@ def train(graphdef, params, cfg: OccupancyConfig, tcfg: TrainConfig, train_data:
     """
     from tqdm import tqdm
 
-    optimizer = make_optimizer(tcfg)
+    optimizer, step_fn = _train_step(graphdef, cfg, tcfg)
     opt_state = optimizer.init(params)
     key = jax.random.PRNGKey(tcfg.seed)
     history = {"step": [], "loss": [], "val": [], "wall_s": 0.0}
@@ -331,7 +339,6 @@ def train(graphdef, params, cfg: OccupancyConfig, tcfg: TrainConfig, train_data:
             state_path.replace(stale)
             print(f"{state_path} was written with another {', '.join(e.differs)}: training starts over (the old "
                   f"state is kept as {stale.name})", flush=True)
-    step_fn = make_train_step(graphdef, cfg, tcfg, optimizer)
     data = {k: jnp.asarray(train_data[k]) for k in _MODEL_KEYS}
     val_idx = None
     if val_data is not None:
