@@ -1,6 +1,6 @@
 """Property tests (hypothesis) of the renderer, the coverage gain, the novelty update and the beam search
-over random Gaussians, cameras and poses, against the rendering semantics (a float64 brute-force
-reference written here), the gain's algebra, and brute-force rollouts of action sequences.
+over random Gaussians, cameras and poses, against the rendering semantics (test_splat's float64
+brute-force reference), the gain's algebra, and brute-force rollouts of action sequences.
 
 Tiny fixed shapes (12 x 16 images; 32 Gaussians, 256 in the realistic scenes; one drone grid), so each
 compiled program is built once: hypothesis varies values only (seeds, scales, tolerances), derandomized.
@@ -23,39 +23,14 @@ from magijax.gaussians import Gaussians, radii_from_knn, sample_proxies
 from magijax.imagine import ImagineConfig
 from magijax.occupancy.mapping import init_map
 from magijax.planner import beam_search
-from magijax.splat import ALPHA_MAX, ALPHA_MIN, NEAR, S_MIN, render
+from magijax.splat import ALPHA_MIN, NEAR, render
+from test_splat import reference  # the float64 rendering semantics
 
 CAM = Camera.from_fov(12, 16, 60.0)
 N = 32
 D_TH = 4.0
 PROPERTY = settings(max_examples=25, deadline=None, derandomize=True, database=None)
 SEEDS = st.integers(0, 2**32 - 1)
-
-
-def reference(g, cam, c2w):
-    """float64 rendering semantics of DESIGN.md (every footprint whole, Gaussians composited in order of z).
-    Returns novelty, alpha, depth ``[H, W]`` and, per pixel, how close the transmittance came to 0.5 at any
-    Gaussian (small: the median depth is ambiguous)."""
-    means, c2w = np.asarray(g.means, np.float64), np.asarray(c2w, np.float64)
-    x, y, z = ((means - c2w[:3, 3]) @ c2w[:3, :3]).T
-    fx, fy, cx, cy = (float(v) for v in (cam.fx, cam.fy, cam.cx, cam.cy))
-    pu, pv = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
-    radii, opacity, novelty = (np.asarray(a, np.float64) for a in (g.radii, g.opacity, g.novelty))
-    t, nov, depth = np.ones(pu.shape), np.zeros(pu.shape), np.zeros(pu.shape)
-    margin = np.full(pu.shape, np.inf)
-    for i in np.argsort(z, kind="stable"):
-        if z[i] <= NEAR:
-            continue
-        s = max(fx * max(radii[i], 0.0) / z[i], S_MIN)
-        d2 = (pu - (fx * x[i] / z[i] + cx)) ** 2 + (pv - (fy * y[i] / z[i] + cy)) ** 2
-        a = np.minimum(ALPHA_MAX, np.clip(opacity[i], 0, 1) * np.exp(-d2 / (2 * s * s)))
-        a[a < ALPHA_MIN] = 0.0
-        nov += t * a * novelty[i]
-        t_new = t * (1 - a)
-        depth[(t > 0.5) & (t_new <= 0.5)] = z[i]
-        margin = np.where(a > 0, np.minimum(margin, np.abs(t_new - 0.5)), margin)
-        t = t_new
-    return nov, 1 - t, depth, margin
 
 
 def random_view(seed, radius_scale=1.0, degenerate=False):
