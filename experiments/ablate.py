@@ -42,7 +42,8 @@ from pathlib import Path
 import numpy as np
 
 from magijax.config import PRESETS, add_arguments, enable_compilation_cache, resolve, use_host_devices
-from magijax.grid import add_grid_arguments, load_records, resolve_jobs, run_grid_from
+from magijax.grid import (add_grid_arguments, index_list, load_records, positive_int, resolve_jobs, run_grid_from,
+                          script_main)
 from magijax.summary import compact, load_results, mean_std, paired, pm_pp, save_results, select, update_page
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -215,8 +216,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sections", default=",".join(SECTIONS), help=f"comma-separated, of {', '.join(SECTIONS)}")
     ap.add_argument("--scenes", default=None, help="comma-separated dev scenes (default castle_60m,gothic_cathedral)")
-    ap.add_argument("--starts", default=None, help="comma-separated start indices (default 0; --full 0,1,2)")
-    ap.add_argument("--steps", type=int, default=None, help="moves per episode (default 100; --quick 4)")
+    ap.add_argument("--starts", type=index_list, default=None, help="comma-separated start indices (default 0; --full 0,1,2)")
+    ap.add_argument("--steps", type=positive_int, default=None, help="moves per episode (default 100; --quick 4)")
     ap.add_argument("--quick", action="store_true", help="tiny preset, castle_60m, 4 steps")
     ap.add_argument("--full", action="store_true", help="castle_60m, gothic_cathedral, bullring_arena, arras_belfry x "
                                                         "starts 0-2")
@@ -242,8 +243,8 @@ def main(argv=None):
             ap.error(f"unknown section {s!r}; choose from {', '.join(SECTIONS)}")
     scenes = (args.scenes.split(",") if args.scenes else ["castle_60m"] if args.quick else
               list(FULL_SCENES) if args.full else list(FULL_SCENES[:2]))
-    starts = [int(k) for k in args.starts.split(",") if k] if args.starts else list(FULL_STARTS) if args.full else [0]
-    args.steps = args.steps or (4 if args.quick else 100)
+    starts = args.starts if args.starts else list(FULL_STARTS) if args.full else [0]
+    args.steps = args.steps if args.steps is not None else 4 if args.quick else 100
     args.out = args.out or str(ROOT / "runs" / tag)
     extra = {k: v for k, v in vars(args).items() if k in resolve().to_dict() and v is not None}
     if args.rules is not None:
@@ -275,4 +276,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    script_main(main)

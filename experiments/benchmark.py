@@ -35,7 +35,7 @@ import sys
 from pathlib import Path
 
 from magijax.config import add_arguments, config_from, enable_compilation_cache, overrides_from, use_host_devices
-from magijax.grid import add_grid_arguments, run_grid_from
+from magijax.grid import add_grid_arguments, index_list, positive_int, run_grid_from, script_main
 from magijax.policies import POLICIES
 from magijax.scene import SPLITS, find_scene, load_scene
 from magijax.summary import (compact, completeness_table, load_results, paired_table, plot_curves, policy_table,
@@ -113,8 +113,8 @@ def main(argv=None):
     ap.add_argument("--scenes", default=None, help="comma-separated names or paths (default: the split's)")
     ap.add_argument("--scenes-dir", default=scenes_dir_default(), help="folder of the test split's meshes")
     ap.add_argument("--policies", default=",".join(POLICIES))
-    ap.add_argument("--starts", default=None, help="comma-separated start indices (default 0,1,2; --full 0-4)")
-    ap.add_argument("--steps", type=int, default=None, help="moves per episode (default 100; --quick 10)")
+    ap.add_argument("--starts", type=index_list, default=None, help="comma-separated start indices (default 0,1,2; --full 0-4)")
+    ap.add_argument("--steps", type=positive_int, default=None, help="moves per episode (default 100; --quick 10)")
     ap.add_argument("--quick", action="store_true", help="2 scenes, start 0, 10 steps, tiny preset")
     ap.add_argument("--full", action="store_true", help="starts 0-4")
     ap.add_argument("--out", default=None, help="grid folder (default runs/<results name>)")
@@ -145,9 +145,9 @@ def main(argv=None):
     if args.quick and not args.scenes:
         names = names[:2]
     scenes = scene_paths(names, args.scenes_dir)
-    starts = ([int(k) for k in args.starts.split(",") if k] if args.starts else
+    starts = (args.starts if args.starts else
               [0] if args.quick else list(range(5)) if args.full else [0, 1, 2])
-    args.steps = args.steps or (10 if args.quick else 100)
+    args.steps = args.steps if args.steps is not None else 10 if args.quick else 100
     args.out = args.out or str(ROOT / "runs" / results.stem)
     fields = overrides_from(args)
     specs = [dict(scene=s, policy=p, seed=k, start=k, rules=args.rules, **fields)
@@ -165,4 +165,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    script_main(main)

@@ -414,12 +414,51 @@ def _run_locked(jobs, out, root, batch_size, workers, pin, ray, cpus_per_task, p
     return load_records(out, jobs)
 
 
+def positive_int(text: str) -> int:
+    """argparse type: an int >= 1."""
+    import argparse
+
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {v}")
+    return v
+
+
+def index_list(text: str) -> list[int]:
+    """argparse type: comma-separated distinct ints >= 0 (start indices)."""
+    import argparse
+
+    try:
+        out = [int(k) for k in text.split(",") if k.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers >= 0, got {text!r}") from None
+    if not out or min(out) < 0 or len(set(out)) != len(out):
+        raise argparse.ArgumentTypeError(f"expected distinct comma-separated integers >= 0, got {text!r}")
+    return out
+
+
+def script_main(main) -> None:
+    """Run an experiment script's ``main``: bad input (ValueError, FileNotFoundError) ends with one line and
+    exit code 2, Ctrl-C with one line and 130."""
+    try:
+        main()
+    except (ValueError, FileNotFoundError) as e:
+        print(f"{Path(sys.argv[0]).name}: error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    except KeyboardInterrupt:
+        print(f"{Path(sys.argv[0]).name}: interrupted", file=sys.stderr)
+        raise SystemExit(130) from None
+
+
 def add_grid_arguments(parser) -> None:
     """The grid flags of the experiment scripts and ``magijax grid``: --batch-size, --workers, --pin, --ray,
     --cpus-per-task."""
     g = parser.add_argument_group("grid (magijax.grid)")
-    g.add_argument("--batch-size", type=int, default=8, help="episodes per lockstep batch (default 8)")
-    g.add_argument("--workers", type=int, default=1, help="local worker processes (default 1)")
+    g.add_argument("--batch-size", type=positive_int, default=8, help="episodes per lockstep batch (default 8)")
+    g.add_argument("--workers", type=positive_int, default=1, help="local worker processes (default 1)")
     g.add_argument("--pin", action="store_true", help="pin each local worker to one core, single-threaded XLA")
     g.add_argument("--ray", default=None, metavar="ADDRESS",
                    help="run batches as Ray tasks: auto (a running cluster), an address, or local")
