@@ -148,15 +148,16 @@ def test_killed_training_resumes_to_the_same_weights_and_a_stale_state_starts_ov
     for a, b in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(got)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert hist["loss"] == ref_hist["loss"] and hist["last_step"] == 4
-    # other training settings, or other data: the old state is set aside, training starts over and says why
-    other = T.TrainConfig(**{**tcfg.to_dict(), "lr": 5e-3})
-    T.train(graphdef, params, TINY, other, tiny_data, run_dir=tmp_path / "b", progress=False)
-    assert "was written with another train: training starts over" in capsys.readouterr().out
-    assert (tmp_path / "b" / "run_state.stale.npz").is_file()
+    # other data (or other training settings, code): the old state is set aside, training starts over and
+    # says why (the same configuration: its compiled step is reused)
     flipped = dict(tiny_data, labels=1 - tiny_data["labels"])
     assert T.data_digest(flipped) != T.data_digest(tiny_data) == T.data_digest(dict(tiny_data))
-    meta = {"model": TINY.to_dict(), "train": other.to_dict(), "code": T.code_version(), "data": T.data_digest(flipped)}
+    T.train(graphdef, params, TINY, tcfg, flipped, run_dir=tmp_path / "b", progress=False)
+    assert "was written with another data: training starts over" in capsys.readouterr().out
+    assert (tmp_path / "b" / "run_state.stale.npz").is_file()
+    other = T.TrainConfig(**{**tcfg.to_dict(), "lr": 5e-3})
+    meta = {"model": TINY.to_dict(), "train": other.to_dict(), "code": "another", "data": T.data_digest(flipped)}
     with pytest.raises(T.StaleRunState) as e:
         T.load_run_state(tmp_path / "b" / "run_state.npz", params, T.make_optimizer(other).init(params),
                          jax.random.PRNGKey(0), meta)
-    assert e.value.differs == ["data"]
+    assert e.value.differs == ["code", "train"]

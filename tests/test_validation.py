@@ -214,18 +214,13 @@ def test_checkpoint_with_nan_weights_is_refused(tmp_path):
     from magijax.occupancy import model as M
     from test_occupancy_model import TINY
 
-    _, params = M.init_model(TINY, seed=0)
-    pure = params.to_pure_dict()
+    _, abstract = M.abstract_model(TINY)  # shapes only: no model is built
+    pure = jax.tree_util.tree_map(lambda a: np.full(a.shape, 0.1, a.dtype), abstract.to_pure_dict())
+    M.save_checkpoint(tmp_path / "good", TINY, pure)
+    M.load_checkpoint(tmp_path / "good")  # loads
     leaves, treedef = jax.tree_util.tree_flatten(pure)
-    leaves[0] = np.full(np.shape(leaves[0]), np.nan, np.float32)
-    state = jax.tree_util.tree_unflatten(treedef, leaves)
-    good = M.save_checkpoint(tmp_path / "good", TINY, params)[0]
-    M.load_checkpoint(good)  # loads
-    import flax.nnx as nnx
-
-    bad_params = nnx.State(params)
-    nnx.replace_by_pure_dict(bad_params, state)
-    M.save_checkpoint(tmp_path / "bad", TINY, bad_params)
+    leaves[0] = np.full(leaves[0].shape, np.nan, leaves[0].dtype)
+    M.save_checkpoint(tmp_path / "bad", TINY, jax.tree_util.tree_unflatten(treedef, leaves))
     with pytest.raises(ValueError, match="bad.msgpack hold NaN or inf"):
         M.load_checkpoint(tmp_path / "bad")
 
@@ -374,8 +369,13 @@ def test_grid_flags_and_out_are_checked_with_one_line(capsys, tmp_path):
     afile.write_text("x")
     base = ["grid", "--specs", str(specs), "--preset", "tiny", "--steps", "2"]
     assert "--out " + str(afile) + " is a file" in one_line_error(capsys, base + ["--out", str(afile)])
-    assert "--workers must be >= 1, got 0" in one_line_error(capsys, base + ["--out", str(tmp_path / "g"), "--workers", "0"])
-    assert "--batch-size must be >= 1" in one_line_error(capsys, base + ["--out", str(tmp_path / "g"), "--batch-size", "0"])
+    assert "--steps must be >= 1, got 0" in one_line_error(capsys, base[:-1] + ["0", "--out", str(tmp_path / "g")])
+    for flag in ("--workers", "--batch-size"):  # argparse types: its usage line and one error line, exit 2
+        with pytest.raises(SystemExit) as e:
+            main(base + ["--out", str(tmp_path / "g"), flag, "0"])
+        assert e.value.code == 2
+        assert f"argument {flag}: expected an integer >= 1, got 0" in capsys.readouterr().err
+    assert not (tmp_path / "g").exists()
 
 
 def test_out_never_replaces_a_folder_that_is_not_an_earlier_output(capsys, tmp_path, monkeypatch):
