@@ -1,7 +1,8 @@
 """The paper's ablations on dev scenes: N_b x N_d, N_f, proxy density, the imagined-map rules, and the
 perfect-imagination bound (occupancy backends), as one resumable grid of batched episodes.
 
-    python experiments/ablate.py                         # every section, castle_60m + gothic_cathedral, start 0
+    python experiments/ablate.py                         # bound, rules, nbnd, nf: castle_60m + gothic_cathedral, start 0
+    python experiments/ablate.py --sections density      # the density section (its 4x cell costs ~4 episodes)
     python experiments/ablate.py --sections bound,rules  # some sections (the report covers all finished ones)
     python experiments/ablate.py --quick                 # tiny preset, castle_60m, 4 steps (a smoke run)
     python experiments/ablate.py --full --ray auto       # 4 dev scenes x starts 0-2, on a cluster
@@ -49,6 +50,9 @@ from magijax.summary import compact, load_results, mean_std, paired, pm_pp, save
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
 SECTIONS = ("bound", "rules", "nbnd", "nf", "density")
+# the default run (fits ~90 min on a 2-core CPU: 83 min of batch time measured, docs/benchmarks.md); --quick and
+# --full run every section, and density runs on its own with --sections density (26 min measured)
+DEFAULT_SECTIONS = ("bound", "rules", "nbnd", "nf")
 NB, ND = (1, 2, 5, 10), (1, 2, 5, 10, 15)
 NF = (1, 2, 4, 6, 10)
 DENSITY = (0.5, 1.0, 2.0, 4.0)
@@ -214,7 +218,8 @@ def publish(rows: list[dict], meta: dict, results: Path, prefix: Path) -> None:
 def main(argv=None):
     use_host_devices()  # before JAX starts
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--sections", default=",".join(SECTIONS), help=f"comma-separated, of {', '.join(SECTIONS)}")
+    ap.add_argument("--sections", default=None, help=f"comma-separated, of {', '.join(SECTIONS)} (default "
+                    f"{','.join(DEFAULT_SECTIONS)}; --quick and --full: all)")
     ap.add_argument("--scenes", default=None, help="comma-separated dev scenes (default castle_60m,gothic_cathedral)")
     ap.add_argument("--starts", type=index_list, default=None, help="comma-separated start indices (default 0; --full 0,1,2)")
     ap.add_argument("--steps", type=positive_int, default=None, help="moves per episode (default 100; --quick 4)")
@@ -237,6 +242,8 @@ def main(argv=None):
     if args.table_only:
         publish(*load_results(results), results, prefix)
         return
+    if args.sections is None:
+        args.sections = ",".join(SECTIONS if args.quick or args.full else DEFAULT_SECTIONS)
     sections = [s for s in args.sections.split(",") if s]
     for s in sections:
         if s not in SECTIONS:
