@@ -517,10 +517,16 @@ def _derive(mesh: trimesh.Trimesh, intersector, given: dict, seed: int = 0) -> d
     return out
 
 
+def _cell_centres(cam_box, grid, idx) -> np.ndarray:
+    """``[M, 3]`` float64 centres of pose-grid cells ``idx [M, 3]`` over the camera box (the host-side twin of
+    the action space's position table, used before a scene exists)."""
+    return cam_box[0] + (np.asarray(idx) + 0.5) * ((cam_box[1] - cam_box[0]) / np.asarray(grid))
+
+
 def _derive_starts(mesh, intersector, kind, cam_box, grid, scene_box, clearance, seed) -> np.ndarray:
     cell = (cam_box[1] - cam_box[0]) / grid
     idx = np.stack(np.meshgrid(*[np.arange(n) for n in grid], indexing="ij"), -1).reshape(-1, 3)
-    pos = cam_box[0] + (idx + 0.5) * cell
+    pos = _cell_centres(cam_box, grid, idx)
     ok = clear_of_geometry((mesh, intersector, kind), pos, max(clearance, 0.25 * float(cell.min())))
     free = np.flatnonzero(ok)
     if len(free) == 0:
@@ -566,7 +572,7 @@ def _check_given_starts(mesh, intersector, s: dict, path) -> None:
     room), naming them."""
     box, grid = s["camera_box"], np.asarray(s["pose_grid"])
     starts = s["start_poses"]
-    pos = box[0] + (starts[:, :3] + 0.5) * (box[1] - box[0]) / grid
+    pos = _cell_centres(box, grid, starts[:, :3])
     ok = clear_of_geometry((mesh, intersector, s["kind"]), pos, 0.5 * s["ground_clearance"])
     if not ok.all():
         bad = starts[~ok].tolist()
