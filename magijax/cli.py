@@ -143,8 +143,8 @@ def cmd_grid(args) -> int:
         raise ValueError(f"{args.specs} must hold a JSON list of episode specs (objects with scene, policy, seed, ...)")
     try:
         records = run_grid_from(args, specs)
-    except SystemExit as e:  # its one-line error is printed
-        return e.code if isinstance(e.code, int) else 2
+    except SystemExit as e:  # Ctrl-C (130) or failed batches (1), its line printed
+        return e.code
     print("| scene | policy | seed | start | N_b | N_d | N_f | AUC | final coverage | refused |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for m in records:

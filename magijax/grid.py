@@ -466,17 +466,15 @@ def add_grid_arguments(parser) -> None:
 
 
 def run_grid_from(args, specs: list[dict], max_sizes: tuple[int, int] | None = None) -> list[dict]:
-    """`run_grid` with the flags of `add_grid_arguments` (and --out, --steps, --preset); Ctrl-C exits 130."""
+    """`run_grid` with the flags of `add_grid_arguments` (and --out, --steps, --preset); Ctrl-C exits 130, failed
+    batches 1. Bad input raises ValueError before any scene loads (the CLI's `main` and `script_main` print it
+    as one line; --workers and --batch-size are checked by their argparse types)."""
     from .report import check_out
 
+    if args.steps < 1:
+        raise ValueError(f"--steps must be >= 1, got {args.steps}")
+    check_out(args.out, staged=False)
     try:
-        if args.workers < 1:
-            raise ValueError(f"--workers must be >= 1, got {args.workers}")
-        if args.batch_size < 1:
-            raise ValueError(f"--batch-size must be >= 1, got {args.batch_size}")
-        if args.steps < 1:
-            raise ValueError(f"--steps must be >= 1, got {args.steps}")
-        check_out(args.out, staged=False)
         return run_grid(specs, args.out, steps=args.steps, preset=args.preset, batch_size=args.batch_size,
                         workers=args.workers, pin=args.pin, ray=args.ray, cpus_per_task=args.cpus_per_task,
                         max_sizes=max_sizes)
@@ -485,6 +483,3 @@ def run_grid_from(args, specs: list[dict], max_sizes: tuple[int, int] | None = N
     except GridError as e:
         print(f"magijax: error: {e}", file=sys.stderr)
         raise SystemExit(1) from None
-    except (ValueError, FileNotFoundError) as e:
-        print(f"magijax: error: {e}", file=sys.stderr)
-        raise SystemExit(2) from None
