@@ -6,8 +6,8 @@ the camera) lets the closed loop fade the novelty of Gaussians a real view looke
 
 Both the gain and the rendered novelty image are linear in the Gaussians' novelty, so what one Gaussian
 contributes to a weighted pixel sum of the novelty image, ``d/d n_i sum_p W(p) novelty(p)``, does not
-depend on the novelty itself: `novelty_contribution` computes it (one render and its VJP) and is the one
-implementation behind the planner's view cache (`gain_contribution`, W = the gain's pixel weights) and
+depend on the novelty itself: `novelty_contribution` computes it (one forward pass of the renderer, `splat.render_contributions`) and
+is the one implementation behind the planner's view cache (`gain_contribution`, W = the gain's pixel weights) and
 `visibility` (W = 1).
 """
 
@@ -16,9 +16,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .camera import NEAR, Camera, nearest_pixel, project, world_to_camera
+from .camera import NEAR, Camera, nearest_pixel
 from .checks import check_c2w, check_gaussians
-from .splat import DEFAULT_MODE, S_MIN, Render, render
+from .splat import DEFAULT_MODE, Render, render_contributions
 
 
 def coverage_gain(r: Render, d_th) -> jax.Array:
@@ -44,29 +44,36 @@ def gain_weights(depth, d_th) -> jax.Array:
     return jnp.where(depth > 0, w, 0.0)
 
 
-def novelty_contribution(g, cam: Camera, c2w, pixel_weights, *, mode: str = DEFAULT_MODE, near: float = NEAR,
-                         **render_options) -> tuple[jax.Array, Render]:
+def novelty_contribution(g, cam: Camera, c2w, pixel_weights, weight_args=None, *, mode: str = DEFAULT_MODE,
+                         near: float = NEAR, **render_options) -> tuple[jax.Array, Render]:
     """(``contrib [N]``, the `Render` of view ``c2w [4, 4]``): ``contrib_i = d/d n_i sum_p W(p) novelty(p)``
-    with ``W = pixel_weights(render) [H, W]``, from one render and its VJP.
+    with ``W = pixel_weights(render, weight_args) [H, W]``, from one forward pass of the renderer
+    (`splat.render_contributions`; ``pixel_weights`` must be a hashable, module-level function).
 
     ``novelty(p) = sum_i T_i(p) alpha_i(p) n_i`` is linear in the novelty ``n`` and the weights may depend
     on the render's depth and alpha only (which do not depend on ``n``), so ``contrib_i = sum_p W(p) T_i(p)
-    alpha_i(p)`` and ``sum_p W(p) novelty(p) = <n, contrib>`` for any novelty.
+    alpha_i(p)`` and ``sum_p W(p) novelty(p) = <n, contrib>`` for any novelty. In fast mode the returned
+    render's novelty image is 0 (not computed); its alpha and depth are `render`'s.
     """
-    c2w = jnp.asarray(c2w, jnp.float32)
-    r, pull = jax.vjp(lambda n: render(g.replace(novelty=n), cam, c2w, mode=mode, near=near, **render_options),
-                      jnp.asarray(g.novelty, jnp.float32))
-    w = jnp.asarray(pixel_weights(r), jnp.float32)
-    (contrib,) = pull(Render(novelty=w, alpha=jnp.zeros_like(r.alpha), depth=jnp.zeros_like(r.depth)))
-    return contrib, r
+    out = render_contributions(g, cam, jnp.asarray(c2w, jnp.float32), pixel_weights, weight_args, mode=mode,
+                               near=near, **render_options)
+    return out.weighted, out.render
+
+
+def _gain_pixel_weights(r: Render, d_th) -> jax.Array:
+    return gain_weights(r.depth, d_th)
+
+
+def _unit_pixel_weights(r: Render, _) -> jax.Array:
+    return jnp.ones_like(r.alpha)
 
 
 def gain_contribution(g, cam: Camera, c2w, d_th, *, mode: str = DEFAULT_MODE, near: float = NEAR,
                       **render_options) -> tuple[jax.Array, Render]:
     """(``d coverage_gain / d novelty [N]``, the `Render`) of view ``c2w``: the gain of that view for any
     novelty ``n`` is ``<n, contrib>`` (the planner's view cache)."""
-    return novelty_contribution(g, cam, c2w, lambda r: gain_weights(r.depth, d_th), mode=mode, near=near,
-                                **render_options)
+    return novelty_contribution(g, cam, c2w, _gain_pixel_weights, jnp.asarray(d_th, jnp.float32), mode=mode,
+                                near=near, **render_options)
 
 
 def mark_observed(g, cam: Camera, c2w, depth, tolerance, *, near: float = NEAR) -> jax.Array:
@@ -98,26 +105,16 @@ def visibility(g, cam: Camera, c2w, *, mode: str = DEFAULT_MODE, near: float = N
 
 
 def observe_view(g, cam: Camera, c2w, *, mode: str = DEFAULT_MODE, near: float = NEAR) -> tuple[Render, jax.Array]:
-    """(the `Render` of view ``c2w [4, 4]``, visibility ``[N]`` in [0, 1]), from one render.
+    """(the `Render` of view ``c2w [4, 4]``, visibility ``[N]`` in [0, 1]), from one forward pass.
 
-    ``vis_i = sum_p T_i(p) alpha_i(p) / sum_p alpha_i(p)`` over the image's pixels, where the numerator is
-    ``d/d n_i sum_p novelty(p)`` (`novelty_contribution` with W = 1: the render's own transmittance) and
-    the denominator is the unoccluded footprint mass, computed separably, ``o_i sum_j g(j + 0.5 - u_i)
-    sum_k g(k + 0.5 - v_i)`` with ``g(d) = exp(-d^2 / (2 s_i^2))`` (the 0.99 clamp and the 1/255 cut are
-    ignored, so ``vis`` errs a few percent low). A Gaussian alone in view has ``vis`` about 1, one behind an
-    opaque layer about 0, one behind a layer of opacity o about 1 - o. 0 behind the camera or with
-    opacity 0.
+    ``vis_i = sum_p T_i(p) alpha_i(p) / sum_p alpha_i(p)`` over the image's pixels: the numerator is
+    ``d/d n_i sum_p novelty(p)`` (`novelty_contribution` with W = 1: the render's own transmittance), the
+    denominator the Gaussian's unoccluded footprint mass (the 0.99 clip and the 1/255 cut applied), both
+    from the same cells (`splat.render_contributions`). A Gaussian alone in view has ``vis`` 1, one behind
+    an opaque layer about 0, one behind a layer of opacity o about 1 - o; 0 off-screen, behind the camera
+    or with opacity 0. In fast mode the render's novelty image is 0 (not computed).
     """
-    c2w = jnp.asarray(c2w, jnp.float32)
-    seen_mass, r = novelty_contribution(g, cam, c2w, lambda r: jnp.ones_like(r.novelty), mode=mode, near=near)
-    uv, z = project(cam, world_to_camera(c2w, g.means))
-    in_front = z > near
-    s = jnp.maximum(cam.fx * jnp.maximum(jnp.asarray(g.radii, jnp.float32), 0.0)
-                    / jnp.where(in_front, z, 1.0), S_MIN)
-    cols = jnp.arange(cam.width, dtype=jnp.float32) + 0.5
-    rows = jnp.arange(cam.height, dtype=jnp.float32) + 0.5
-    gx = jnp.sum(jnp.exp(-jnp.square(cols[None, :] - uv[:, 0:1]) / (2.0 * jnp.square(s[:, None]))), axis=1)
-    gy = jnp.sum(jnp.exp(-jnp.square(rows[None, :] - uv[:, 1:2]) / (2.0 * jnp.square(s[:, None]))), axis=1)
-    mass = jnp.clip(jnp.asarray(g.opacity, jnp.float32), 0.0, 1.0) * gx * gy
-    vis = jnp.where(in_front & (mass > 1e-6), seen_mass / jnp.maximum(mass, 1e-6), 0.0)
-    return r, jnp.clip(vis, 0.0, 1.0)
+    out = render_contributions(g, cam, jnp.asarray(c2w, jnp.float32), _unit_pixel_weights, None, mode=mode,
+                               near=near)
+    vis = jnp.where(out.footprint > 1e-6, out.weighted / jnp.maximum(out.footprint, 1e-6), 0.0)
+    return out.render, jnp.clip(vis, 0.0, 1.0)

@@ -283,18 +283,26 @@ class _Blocks(NamedTuple):
     first: jax.Array   # float32 index of this block's first cell inside the window
 
 
-def _gather_blocks(sc: _Screen, novelty, layout: _Layout, gid, blk, width: int) -> _Blocks:
-    """Parameters of blocks ``blk [M]`` owned by Gaussians ``gid [M]`` (one gather per field)."""
-    slot0 = sc.row0[gid] * width + sc.col0[gid]
+def _block_table(sc: _Screen, novelty, layout: _Layout, width: int) -> jax.Array:
+    """``[N, 10]`` float32: every Gaussian's block parameters in one row (int fields as their bits), so that
+    a chunk of blocks gathers one row per block instead of one value per field (3x fewer gather loops)."""
+    slot0 = sc.row0 * width + sc.col0
     if layout.plane is not None:
-        slot0 = slot0 + layout.plane[gid]
-    cells = jnp.where(blk < layout.total, sc.kx[gid] * sc.ky[gid], 0)
-    return _Blocks(du0=sc.u[gid] - sc.col0[gid].astype(jnp.float32) - 0.5,
-                   dv0=sc.v[gid] - sc.row0[gid].astype(jnp.float32) - 0.5,
-                   inv2s2=sc.inv2s2[gid], opacity=sc.opacity[gid],
-                   novelty=jnp.asarray(novelty, jnp.float32)[gid], z=sc.z[gid], slot0=slot0,
-                   kx=jnp.maximum(sc.kx[gid], 1).astype(jnp.float32), cells=cells.astype(jnp.float32),
-                   first=((blk - layout.start[gid]) * BLOCK).astype(jnp.float32))
+        slot0 = slot0 + layout.plane
+    bits = lambda x: jax.lax.bitcast_convert_type(x.astype(jnp.int32), jnp.float32)  # noqa: E731
+    return jnp.stack([sc.u - sc.col0.astype(jnp.float32) - 0.5, sc.v - sc.row0.astype(jnp.float32) - 0.5,
+                      sc.inv2s2, sc.opacity, jnp.asarray(novelty, jnp.float32), sc.z, bits(slot0),
+                      bits(layout.start), jnp.maximum(sc.kx, 1).astype(jnp.float32),
+                      (sc.kx * sc.ky).astype(jnp.float32)], axis=-1)
+
+
+def _gather_blocks(table, layout: _Layout, gid, blk) -> _Blocks:
+    """Parameters of blocks ``blk [M]`` owned by Gaussians ``gid [M]`` (`_block_table` rows)."""
+    r = table[gid]
+    ints = lambda x: jax.lax.bitcast_convert_type(x, jnp.int32)  # noqa: E731
+    return _Blocks(du0=r[:, 0], dv0=r[:, 1], inv2s2=r[:, 2], opacity=r[:, 3], novelty=r[:, 4], z=r[:, 5],
+                   slot0=ints(r[:, 6]), kx=r[:, 8], cells=jnp.where(blk < layout.total, r[:, 9], 0.0),
+                   first=((blk - ints(r[:, 7])) * BLOCK).astype(jnp.float32))
 
 
 def _cells(b: _Blocks, width: int, dead: int):
@@ -348,58 +356,117 @@ def _skippable(skip: bool, needed, work, carry, axes: frozenset = frozenset()):
 # ------------------------------------------------------------------------------------------ composite
 
 
+def _skippable_ys(skip: bool, needed, work, carry, dead, axes: frozenset = frozenset()):
+    """`_skippable` for a scan step that also emits values: ``work(carry) -> (carry, ys)``; a skipped step
+    emits ``dead`` (ys of the same shapes)."""
+    if not skip:
+        return work(carry)
+    return jax.lax.cond(needed, lambda c: _vary(work(c), axes), lambda c: _vary((c, dead), axes), carry)
+
+
 def _composite_fast(sc: _Screen, novelty, layout: _Layout, n: int, hw: int, width: int, n_bins: int,
-                    skip: bool, axes: frozenset = frozenset()):
+                    skip: bool, axes: frozenset = frozenset(), with_novelty: bool = True):
+    """Fast-mode images ``[hw]`` (novelty, alpha, depth), the per-bin novelty factor ``[bins, hw + 1]``
+    (`_resolve_bins`) and the block table (`_block_table`, for the second pass of `_fast_weights`).
+    ``with_novelty=False`` leaves out the novelty slab (the novelty image is then 0)."""
     size = n_bins * (hw + 1)
     steps = layout.mark.shape[-1] // FAST_CHUNK
+    table = _block_table(sc, novelty, layout, width)
 
     def step(carry, k):
         def work(carry):
             *slabs, last = carry
-            keys = _owners(layout.mark, k * FAST_CHUNK, FAST_CHUNK, last)
-            gid = jnp.where(keys >= 0, keys % n, 0)
-            blk = k * FAST_CHUNK + jnp.arange(FAST_CHUNK, dtype=jnp.int32)
-            b = _gather_blocks(sc, novelty, layout, gid, blk, width)
-            slot, alpha = _cells(b, width, size)  # the dead slot `size` is dropped by the sums
-            slot = slot.reshape(-1)
-            a = _absorbance(alpha)
-            # three independent segment sums into the [bins, H*W + 1] slabs; a chunk's cells come from
-            # few Gaussians, so the writes stay within a small part of each slab
+            keys, _, b, slot, alpha, a = _fast_chunk(table, layout, n, width, size, k, last)
+            # independent segment sums into the [bins, H*W + 1] slabs; a chunk's cells come from few
+            # Gaussians, so the writes stay within a small part of each slab
             add = lambda s, x: s.at[slot].add(x.reshape(-1), mode="drop")  # noqa: E731
             A, AN, AZ = slabs
-            return add(A, a), add(AN, a * b.novelty[:, None]), add(AZ, a * b.z[:, None]), keys[-1]
+            AN = add(AN, a * b.novelty[:, None]) if with_novelty else AN
+            return add(A, a), AN, add(AZ, a * b.z[:, None]), keys[-1]
         return _skippable(skip, k * FAST_CHUNK < layout.total, work, carry, axes), None
 
     zeros = jnp.zeros(size, jnp.float32)
-    init = _vary((zeros, zeros, zeros, jnp.int32(-1)), axes)
+    init = _vary((zeros, zeros if with_novelty else jnp.zeros(n_bins, jnp.float32), zeros, jnp.int32(-1)), axes)
     (A, AN, AZ, _), _ = jax.lax.scan(step, init, jnp.arange(steps, dtype=jnp.int32))
-    A, AN, AZ = (x.reshape(n_bins, hw + 1)[:, :hw] for x in (A, AN, AZ))
-    # transmittance at each bin's start: an exclusive prefix over bins, as a [bins, bins] matmul
-    strict = jnp.tril(jnp.ones((n_bins, n_bins), jnp.float32), -1)
-    t_start = jnp.exp(-(strict @ A))
-    t_end = t_start * jnp.exp(-A)
+    A, AZ = A.reshape(n_bins, hw + 1), AZ.reshape(n_bins, hw + 1)
+    AN = AN.reshape(n_bins, hw + 1) if with_novelty else jnp.zeros_like(A)
+    return (*_resolve_bins(A, AN, AZ, hw), table)
+
+
+def _fast_chunk(table, layout: _Layout, n: int, width: int, size: int, k, last):
+    """Chunk ``k`` of the fast-mode buffer: (owner keys and Gaussians ``[FAST_CHUNK]``, `_Blocks`, flat slots
+    ``[FAST_CHUNK * BLOCK]``, alpha and absorbance ``[FAST_CHUNK, BLOCK]``); ``last``: the owner of the block
+    before the chunk."""
+    keys = _owners(layout.mark, k * FAST_CHUNK, FAST_CHUNK, last)
+    gid = jnp.where(keys >= 0, keys % n, 0)
+    blk = k * FAST_CHUNK + jnp.arange(FAST_CHUNK, dtype=jnp.int32)
+    b = _gather_blocks(table, layout, gid, blk)
+    slot, alpha = _cells(b, width, size)  # the dead slot `size` is dropped by the sums
+    return keys, gid, b, slot.reshape(-1), alpha, _absorbance(alpha)
+
+
+def _fast_weights(table, layout: _Layout, q, n: int, width: int, size: int, skip: bool, axes: frozenset):
+    """Second pass of fast mode (`render_contributions`): the chunks' cells again, and per Gaussian
+    ``(sum_f q[slot_f] a_f, sum_f alpha_f)`` ``[N]`` over its fragments f; ``q [size + 1]`` is the flat
+    per-slot factor (0 at the dead slot)."""
+    steps = layout.mark.shape[-1] // FAST_CHUNK
+
+    def step(carry, k):
+        def work(carry):
+            w, f, last = carry
+            keys, gid, _, slot, alpha, a = _fast_chunk(table, layout, n, width, size, k, last)
+            wb = jnp.sum(q[slot].reshape(a.shape) * a, axis=-1)  # a block's cells have one owner
+            return w.at[gid].add(wb), f.at[gid].add(jnp.sum(alpha, axis=-1)), keys[-1]
+        return _skippable(skip, k * FAST_CHUNK < layout.total, work, carry, axes), None
+
+    zeros = jnp.zeros(n, jnp.float32)
+    (w, f, _), _ = jax.lax.scan(step, _vary((zeros, zeros, jnp.int32(-1)), axes), jnp.arange(steps, dtype=jnp.int32))
+    return w, f
+
+
+def _resolve_bins(A, AN, AZ, hw: int):
+    """Images ``[hw]`` (novelty, alpha, depth) and the novelty factor ``[bins, hw + 1]`` from the
+    ``[bins, hw + 1]`` slabs (module docstring, 4). ``T_end = exp(-inclusive prefix of A)`` (one exp per bin
+    and pixel; ``T_start`` is the previous bin's ``T_end``); a bin gives ``factor AN`` of novelty with
+    ``factor = (T_start - T_end) / A = T_start (1 - e^-A) / A`` (so ``d novelty / d AN = factor``), and the
+    median depth is ``AZ / A`` of the bin where T crosses 0.5."""
+    n_bins = A.shape[0]
+    # inclusive prefix over the few bins: unrolled adds (a [bins, bins] matmul or cumsum cost more)
+    acc = [A[0]]
+    for b in range(1, n_bins):
+        acc.append(acc[-1] + A[b])
+    t_end = jnp.exp(-jnp.stack(acc))
+    t_start = jnp.concatenate([jnp.ones_like(t_end[:1]), t_end[:-1]])
     big = A > 1e-6
     safe_a = jnp.where(big, A, 1.0)
-    share = jnp.where(big, -jnp.expm1(-A) / safe_a, 1.0 - 0.5 * A)  # (1 - e^-A) / A, smooth at 0
-    novelty_img = jnp.sum(t_start * AN * share, axis=0)
+    # tiny A: (1 - e^-A) / A = 1 - A / 2 + ..., smooth at 0
+    factor = jnp.where(big, (t_start - t_end) / safe_a, t_start * (1.0 - 0.5 * A))
+    novelty_img = jnp.sum(factor * AN, axis=0)
     cross = big & (t_start > 0.5) & (t_end <= 0.5)
-    depth = jnp.sum(jnp.where(cross, AZ / safe_a, 0.0), axis=0)
-    return novelty_img, 1.0 - t_end[-1], depth
+    a_cross = jnp.sum(jnp.where(cross, A, 0.0), axis=0)
+    depth = jnp.where(a_cross > 0, jnp.sum(jnp.where(cross, AZ, 0.0), axis=0) / jnp.where(a_cross > 0, a_cross, 1.0),
+                      0.0)
+    return novelty_img[:hw], 1.0 - t_end[-1, :hw], depth[:hw], factor
 
 
 def _composite_exact(sc: _Screen, novelty, layout: _Layout, ranked, hw: int, width: int, skip: bool,
-                     axes: frozenset = frozenset()):
+                     axes: frozenset = frozenset(), keep: bool = False):
     """Blocks in depth order, one per scan step. A block's cells all lie in one Gaussian's window, so they
     never share a pixel and a step is exact on its own (batching several blocks per step needs a pairwise
     same-pixel mask, which measured 3x slower here than the extra loop steps). Steps are grouped in
-    chunks of EXACT_CHUNK so that unused capacity is skipped a chunk at a time."""
+    chunks of EXACT_CHUNK so that unused capacity is skipped a chunk at a time. Returns the images ``[hw]``
+    and, with ``keep``, every block's cells for `_exact_weights`: (slot, T alpha, alpha) ``[chunks,
+    EXACT_CHUNK, BLOCK]`` and owners ``[chunks, EXACT_CHUNK]``."""
     chunks = layout.mark.shape[-1] // EXACT_CHUNK
+    table = _block_table(sc, novelty, layout, width)
+    dead = ((jnp.full((EXACT_CHUNK, BLOCK), hw, jnp.int32), jnp.zeros((EXACT_CHUNK, BLOCK), jnp.float32),
+             jnp.zeros((EXACT_CHUNK, BLOCK), jnp.float32), jnp.zeros(EXACT_CHUNK, jnp.int32)) if keep else None)
 
     def block(carry, kk):
         log_t, nov, dep = carry
         k, key = kk
         gid = ranked[jnp.maximum(key, 0)]
-        b = _gather_blocks(sc, novelty, layout, gid[None], k[None], width)
+        b = _gather_blocks(table, layout, gid[None], k[None])
         slot, alpha = _cells(b, width, hw)  # dead cells go to the spare pixel hw, with alpha 0
         slot, alpha = slot.reshape(-1), alpha.reshape(-1)
         a = _absorbance(alpha)
@@ -409,20 +476,46 @@ def _composite_exact(sc: _Screen, novelty, layout: _Layout, ranked, hw: int, wid
         log_t = log_t.at[slot].add(-a)
         tp = jnp.exp(log_t[slot] + a)  # transmittance in front of this Gaussian
         cross = (tp > 0.5) & (tp * (1.0 - alpha) <= 0.5)
-        return (log_t, nov.at[slot].add(tp * alpha * b.novelty),
-                dep.at[slot].add(jnp.where(cross, b.z, 0.0))), None
+        w = tp * alpha  # d novelty(p) / d n of this Gaussian
+        return (log_t, nov.at[slot].add(w * b.novelty),
+                dep.at[slot].add(jnp.where(cross, b.z, 0.0))), ((slot, w, alpha, gid) if keep else None)
 
     def chunk(carry, c):
         def work(carry):
             *images, last = carry
             ks = c * EXACT_CHUNK + jnp.arange(EXACT_CHUNK, dtype=jnp.int32)
             keys = _owners(layout.mark, c * EXACT_CHUNK, EXACT_CHUNK, last)
-            return (*jax.lax.scan(block, tuple(images), (ks, keys), unroll=EXACT_UNROLL)[0], keys[-1])
-        return _skippable(skip, c * EXACT_CHUNK < layout.total, work, carry, axes), None
+            images, ys = jax.lax.scan(block, tuple(images), (ks, keys), unroll=EXACT_UNROLL)
+            return (*images, keys[-1]), ys
+        return _skippable_ys(skip, c * EXACT_CHUNK < layout.total, work, carry, dead, axes)
 
     init = _vary((jnp.zeros(hw + 1, jnp.float32),) * 3 + (jnp.int32(-1),), axes)
-    (log_t, nov, dep, _), _ = jax.lax.scan(chunk, init, jnp.arange(chunks, dtype=jnp.int32))
-    return nov[:hw], 1.0 - jnp.exp(log_t[:hw]), dep[:hw]
+    (log_t, nov, dep, _), cells = jax.lax.scan(chunk, init, jnp.arange(chunks, dtype=jnp.int32))
+    return nov[:hw], 1.0 - jnp.exp(log_t[:hw]), dep[:hw], cells
+
+
+def _weights_pass(cells, q, n: int, per_step: int, total, skip: bool, axes: frozenset):
+    """Second pass over the kept cells: ``(sum_f q[slot_f] v_f, sum_f alpha_f)`` per Gaussian ``[N]`` over
+    its fragments f, where ``v`` is the cells' stored value (fast: absorbance; exact: T alpha) and ``q`` the
+    flat per-slot factor, 0 at the dead slot. ``per_step`` blocks per step (cells ``[steps, ...]``)."""
+    slot, val, alpha, gid = cells
+    steps = gid.shape[0]
+
+    def step(carry, x):
+        k, s, v, al, gd = x
+
+        def work(carry):
+            w, f = carry
+            gd_ = gd.reshape(-1)
+            wb = (q[s] * v).reshape(gd_.shape[0], -1).sum(-1)  # one Gaussian per block: sum its lanes
+            fb = al.reshape(gd_.shape[0], -1).sum(-1)
+            return w.at[gd_].add(wb), f.at[gd_].add(fb)
+        return _skippable(skip, k * per_step < total, work, carry, axes), None
+
+    zeros = jnp.zeros(n, jnp.float32)
+    (w, f), _ = jax.lax.scan(step, _vary((zeros, zeros), axes),
+                             (jnp.arange(steps, dtype=jnp.int32), slot, val, alpha, gid))
+    return w, f
 
 
 # ------------------------------------------------------------------------------------------ one view
@@ -449,6 +542,11 @@ def _capacities(cam: Camera, n: int, max_visible, max_fragments):
 
 def _render_view(cfg: _Config, skip: bool, g, cam: Camera, c2w) -> Render:
     """One view, ``c2w [4, 4]``; ``skip``: skip unused capacity with ``cond`` (unbatched callers)."""
+    return _view(cfg, skip, g, cam, c2w)[0]
+
+
+def _view(cfg: _Config, skip: bool, g, cam: Camera, c2w, keep: bool = False, with_novelty: bool = True):
+    """(`Render`, what the second pass of `_contrib_view` needs, or None without ``keep``)."""
     n = g.means.shape[-2]
     c, max_blocks = _capacities(cam, n, cfg.max_visible, cfg.max_fragments)
     hw = cam.height * cam.width
@@ -457,22 +555,60 @@ def _render_view(cfg: _Config, skip: bool, g, cam: Camera, c2w) -> Render:
     sc = _screen(g, cam, c2w, cfg.near)
     if cfg.mode == "fast":
         layout, _ = _fast_layout(sc, max_blocks, cfg.n_bins, hw, skip, axes)
-        nov, alpha, depth = _composite_fast(sc, g.novelty, layout, n, hw, cam.width, cfg.n_bins, skip, axes)
+        nov, alpha, depth, factor, table = _composite_fast(sc, g.novelty, layout, n, hw, cam.width, cfg.n_bins,
+                                                           skip, axes, with_novelty)
+        extra = ("fast", table, layout, factor, axes)
     else:
         layout, ranked, _ = _exact_layout(sc, c, max_blocks)
-        nov, alpha, depth = _composite_exact(sc, g.novelty, layout, ranked, hw, cam.width, skip, axes)
+        nov, alpha, depth, cells = _composite_exact(sc, g.novelty, layout, ranked, hw, cam.width, skip, axes, keep)
+        extra = ("exact", cells, layout, None, axes)
     shape = (cam.height, cam.width)
-    return Render(novelty=nov.reshape(shape), alpha=alpha.reshape(shape), depth=depth.reshape(shape))
+    r = Render(novelty=nov.reshape(shape), alpha=alpha.reshape(shape), depth=depth.reshape(shape))
+    return r, (extra if keep else None)
+
+
+class Contributions(NamedTuple):
+    """What each Gaussian gives a view (`render_contributions`), ``[N]`` float32 each (``[..., N]`` under
+    vmap), with the view's `Render`.
+
+    weighted: ``d/d n_i sum_p W(p) novelty(p)``, the Gaussian's share of any W-weighted sum of the novelty
+      image per unit of its novelty (the image is linear in novelty, so ``sum_p W novelty = <n, weighted>``).
+    footprint: ``sum_p alpha_i(p)``, its footprint mass with nothing in front (the 0.99 clip and 1/255 cut
+      applied; image pixels only).
+    """
+
+    render: Render
+    weighted: jax.Array
+    footprint: jax.Array
+
+
+def _contrib_view(cfg: _Config, weights, skip: bool, g, cam: Camera, c2w, weight_args) -> Contributions:
+    """One view's `Contributions`: the render, the pixel weights ``W = weights(render, weight_args)`` read
+    off its finished images, and a second pass that sums ``W x d novelty / d n`` per fragment into its
+    Gaussian (fast: the chunks' cells are recomputed, cheaper than storing them; exact: the render keeps
+    each cell's ``T alpha``, which only its depth-ordered pass knows)."""
+    n = g.means.shape[-2]
+    r, (mode, data, layout, factor, axes) = _view(cfg, skip, g, cam, c2w, keep=True,
+                                                  with_novelty=cfg.mode != "fast")
+    w = jnp.asarray(weights(r, weight_args), jnp.float32).reshape(-1)
+    if mode == "fast":  # factor(bin, p) W(p) per slot; the dead slot is bins (hw + 1)
+        per_bin = factor * jnp.concatenate([w, jnp.zeros(1, jnp.float32)])[None, :]
+        q = jnp.concatenate([per_bin.reshape(-1), jnp.zeros(1, jnp.float32)])
+        weighted, footprint = _fast_weights(data, layout, q, n, cam.width, q.shape[0] - 1, skip, axes)
+    else:  # W(p) per pixel; the dead slot is hw
+        q = jnp.concatenate([w, jnp.zeros(1, jnp.float32)])
+        weighted, footprint = _weights_pass(data, q, n, EXACT_CHUNK, layout.total, skip, axes)
+    return Contributions(render=r, weighted=weighted, footprint=footprint)
 
 
 # ----------------------------------------------------------------------------------------- batching
 
 
-def _batch_rule(cfg: _Config, single, axis_size, in_batched, *args):
+def _batch_rule(single, plain, axis_size, in_batched, *args, cpu_map: bool = True):
     """vmap rule. On CPU, views run one after another (`lax.map`, in CPU_LANES independent loops): each
     view's fragments and slabs then stay in cache and `cond` skips its unused capacity; a plain vmap of the
-    same program took 2.4x longer on the benchmark (docs/renderer.md). On other platforms (GPU), plain
-    vmap, which is what they want."""
+    same program took 2.4x longer on the benchmark (docs/renderer.md). On other platforms (GPU), a plain
+    vmap of ``plain`` (the per-view program without skipping), which is what they want."""
     leaves, tree = jax.tree_util.tree_flatten(args)
     flags = jax.tree_util.tree_leaves(in_batched)
     xs = [x for x, b in zip(leaves, flags) if b]
@@ -492,10 +628,21 @@ def _batch_rule(cfg: _Config, single, axis_size, in_batched, *args):
         return jax.tree_util.tree_map(lambda *p: jnp.concatenate(p), *parts)
 
     def other(*xs):
-        return jax.vmap(lambda *xs: _render_view(cfg, False, *rebuild(xs)))(*xs)
+        return jax.vmap(lambda *xs: plain(*rebuild(xs)))(*xs)
 
-    out = jax.lax.platform_dependent(*xs, cpu=cpu, default=other) if cfg.cpu_map else other(*xs)
+    out = jax.lax.platform_dependent(*xs, cpu=cpu, default=other) if cpu_map else other(*xs)
     return out, jax.tree_util.tree_map(lambda _: True, out)
+
+
+def _with_batching(view, plain, cpu_map: bool):
+    """``view`` (the skipping per-view program) with the batching rule above (custom_vmap)."""
+    @jax.custom_batching.custom_vmap
+    def batched_ok(*args):
+        return view(*args)
+
+    batched_ok.def_vmap(lambda axis_size, in_batched, *args: _batch_rule(batched_ok, plain, axis_size,
+                                                                         in_batched, *args, cpu_map=cpu_map))
+    return batched_ok
 
 
 @functools.lru_cache(maxsize=None)
@@ -503,13 +650,7 @@ def _renderer(cfg: _Config):
     """The jitted renderer for one static configuration: custom_vjp (reverse mode through the plain
     per-view function) around custom_vmap (the batching rule above)."""
     view = functools.partial(_render_view, cfg, True)
-
-    @jax.custom_batching.custom_vmap
-    def batched_ok(g, cam, c2w):
-        return view(g, cam, c2w)
-
-    batched_ok.def_vmap(lambda axis_size, in_batched, *args: _batch_rule(cfg, batched_ok, axis_size,
-                                                                         in_batched, *args))
+    batched_ok = _with_batching(view, functools.partial(_render_view, cfg, False), cfg.cpu_map)
 
     @jax.custom_vjp
     def fn(g, cam, c2w):
@@ -520,6 +661,14 @@ def _renderer(cfg: _Config):
 
     fn.defvjp(fwd, lambda pullback, ct: pullback(ct))
     return jax.jit(fn)
+
+
+@functools.lru_cache(maxsize=None)
+def _contributor(cfg: _Config, weights):
+    """The jitted `render_contributions` for one configuration and pixel-weight function (batched like
+    `render`; not differentiable: it computes derivatives)."""
+    return jax.jit(_with_batching(functools.partial(_contrib_view, cfg, weights, True),
+                                  functools.partial(_contrib_view, cfg, weights, False), cfg.cpu_map))
 
 
 # ------------------------------------------------------------------------------------------ public API
@@ -565,6 +714,41 @@ def render(g, cam: Camera, c2w, mode: str = DEFAULT_MODE, *, near: float = NEAR,
     cfg = _Config(mode=mode, near=float(near), max_visible=None if max_visible is None else int(max_visible),
                   max_fragments=None if max_fragments is None else int(max_fragments), n_bins=int(n_bins))
     return _renderer(cfg)(_as_arrays(g), _as_arrays(cam), jnp.asarray(c2w, jnp.float32))
+
+
+def render_contributions(g, cam: Camera, c2w, weights, weight_args=None, mode: str = DEFAULT_MODE, *,
+                         near: float = NEAR, max_visible: int | None = None, max_fragments: int | None = None,
+                         n_bins: int = DEFAULT_BINS) -> Contributions:
+    """Render view ``c2w [4, 4]`` and what each Gaussian gives it (`Contributions`), in one forward pass.
+
+    The novelty image is linear in the Gaussians' novelty ``n``, and ``W = weights(render, weight_args)
+    [H, W]`` may depend on the render's depth and alpha only (not on ``n``), so ``weighted_i = d/d n_i
+    sum_p W(p) novelty(p)`` does not depend on ``n`` either: ``sum_p W novelty = <n, weighted>`` for every
+    novelty. The render keeps its cells; once its images are done, a second pass over those cells sums
+    ``W(p) x d novelty(p) / d n_i`` per fragment into its Gaussian: ``T_i alpha_i`` per pixel in exact mode,
+    ``factor(bin_i, p) a_i(p)`` in fast mode (the bin's transmittance share, see the module docstring). It
+    equals the VJP of `render` in ``n`` (tested) at about a third of its cost. ``footprint_i = sum_p
+    alpha_i(p)`` comes from the same cells. In fast mode the returned render's novelty image is not
+    computed (0): `weighted` replaces it.
+
+    Args:
+      weights: a hashable function ``(Render, weight_args) -> [H, W]`` (a module-level function; it is part
+        of the compiled program's key), e.g. `gain.gain_weights` of the depth.
+      weight_args: a pytree of arrays passed to ``weights`` (run-time values such as ``d_th``).
+      mode, near, max_visible, max_fragments, n_bins: as for `render`.
+    Returns: `Contributions` (render, weighted ``[N]``, footprint ``[N]``); jit- and vmap-able (batched as
+    `render` is), not differentiable. Raises ValueError as `render` does.
+    """
+    _check_mode(mode)
+    check_c2w(c2w, "render_contributions' c2w", batched=False)
+    check_gaussians(g, "render_contributions' Gaussians")
+    if int(n_bins) < 1:
+        raise ValueError(f"n_bins must be >= 1, got {n_bins}")
+    _capacities(cam, g.means.shape[-2], max_visible, max_fragments)
+    cfg = _Config(mode=mode, near=float(near), max_visible=None if max_visible is None else int(max_visible),
+                  max_fragments=None if max_fragments is None else int(max_fragments), n_bins=int(n_bins))
+    return _contributor(cfg, weights)(_as_arrays(g), _as_arrays(cam), jnp.asarray(c2w, jnp.float32),
+                                      _as_arrays(weight_args))
 
 
 @functools.partial(jax.jit, static_argnames=("near", "max_fragments"))
