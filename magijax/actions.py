@@ -399,15 +399,28 @@ def segment_blocked(points, occupied, p0, p1, radius) -> jax.Array:
     under it) may still turn in place or back away, instead of freezing the agent; a turn (``p0 == p1``)
     is never blocked. Moving through, into or towards an obstacle within ``radius`` is blocked.
     """
+    return moves_blocked(points, occupied, p0, jnp.asarray(p1, jnp.float32)[None], radius)[0]
+
+
+def moves_blocked(points, occupied, p0, p1, radius) -> jax.Array:
+    """`segment_blocked` of the moves ``p0 [3] -> p1 [M, 3]`` from one start, ``[M]`` bool. The points are
+    read per component (an ``[N, 3]`` layout does not vectorise on a CPU) and their offsets from ``p0``
+    are shared by the M moves."""
     pts = jnp.asarray(points, jnp.float32)
-    d = jnp.asarray(p1, jnp.float32) - jnp.asarray(p0, jnp.float32)
-    rel = pts - jnp.asarray(p0, jnp.float32)
-    len2 = jnp.dot(d, d)
-    t = jnp.where(len2 > 0, jnp.clip(rel @ d / jnp.where(len2 > 0, len2, 1.0), 0.0, 1.0), 0.0)
-    gap = rel - t[:, None] * d
-    dist2 = jnp.sum(gap * gap, axis=-1)
+    p0 = jnp.asarray(p0, jnp.float32)
+    rel = [pts[:, k] - p0[k] for k in range(3)]  # [N] each
     r = jnp.asarray(radius, jnp.float32)
-    return (r > 0) & jnp.any(occupied & (t > 0) & (dist2 < r * r))
+
+    def one(q):
+        d = q - p0
+        len2 = jnp.dot(d, d)
+        proj = rel[0] * d[0] + rel[1] * d[1] + rel[2] * d[2]
+        t = jnp.where(len2 > 0, jnp.clip(proj / jnp.where(len2 > 0, len2, 1.0), 0.0, 1.0), 0.0)
+        gap = [rel[k] - t * d[k] for k in range(3)]
+        dist2 = gap[0] * gap[0] + gap[1] * gap[1] + gap[2] * gap[2]
+        return (r > 0) & jnp.any(occupied & (t > 0) & (dist2 < r * r))
+
+    return jax.vmap(one)(jnp.asarray(p1, jnp.float32))
 
 
 def known_move(p0, p1, memory) -> jax.Array:
@@ -455,7 +468,7 @@ def legal_moves(space: ActionSpace, state, g, safety_radius, refused=None, flown
     p0 = space.position(state)
     p1 = space.position(nxt)  # [A, 3]
     occupied = g.opacity > OCCUPIED
-    blocked = jax.vmap(lambda q: segment_blocked(g.means, occupied, p0, q, safety_radius))(p1)
+    blocked = moves_blocked(g.means, occupied, p0, p1, safety_radius)
     if flown is not None:
         blocked = blocked & ~known_move(p0, p1, jnp.asarray(flown, jnp.float32))
     if refused is not None:

@@ -138,9 +138,18 @@ def invert_c2w(c2w) -> jax.Array:
 
 def world_to_camera(c2w, points) -> jax.Array:
     """Points ``[..., 3]`` from world to camera frame of the single pose ``c2w: [4, 4]``."""
+    return jnp.stack(_camera_xyz(c2w, points), axis=-1)
+
+
+def _camera_xyz(c2w, points) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Camera-frame x, y, z ``[...]`` of world points ``[..., 3]``: ``R^T (p - t)`` written out per
+    component (a ``[N, 3] @ [3, 3]`` matmul ran 10x slower on a CPU: its minor axis of 3 does not
+    vectorise)."""
     c2w = jnp.asarray(c2w, jnp.float32)
     rot, t = c2w[:3, :3], c2w[:3, 3]
-    return (jnp.asarray(points, jnp.float32) - t) @ rot  # R^T (p - t), row-vector form
+    p = jnp.asarray(points, jnp.float32)
+    d = [p[..., k] - t[k] for k in range(3)]
+    return tuple(d[0] * rot[0, j] + d[1] * rot[1, j] + d[2] * rot[2, j] for j in range(3))
 
 
 def camera_to_world(c2w, points_cam) -> jax.Array:
@@ -171,10 +180,13 @@ def nearest_pixel(cam: Camera, c2w, points, near: float = NEAR):
     the image, so they index a depth map safely whether or not the point is inside. The floor is taken of
     clipped coordinates, so the int32 cast never overflows for points far off-axis.
     """
-    uv, z = project(cam, world_to_camera(c2w, points))
+    x, y, z = _camera_xyz(c2w, points)
+    zs = jnp.where(jnp.abs(z) < 1e-12, 1e-12, z)  # as `project`
+    u = cam.fx * x / zs + cam.cx
+    v = cam.fy * y / zs + cam.cy
     h, w = cam.height, cam.width
-    col = jnp.floor(jnp.clip(uv[..., 0], -1.0, w)).astype(jnp.int32)
-    row = jnp.floor(jnp.clip(uv[..., 1], -1.0, h)).astype(jnp.int32)
+    col = jnp.floor(jnp.clip(u, -1.0, w)).astype(jnp.int32)
+    row = jnp.floor(jnp.clip(v, -1.0, h)).astype(jnp.int32)
     inside = (z > near) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
     return jnp.clip(row, 0, h - 1), jnp.clip(col, 0, w - 1), z, inside
 

@@ -93,7 +93,7 @@ def mark_observed(g, cam: Camera, c2w, depth, tolerance, *, near: float = NEAR) 
     check_gaussians(g, "mark_observed's Gaussians")
     depth = jnp.asarray(depth, jnp.float32)
     row, col, z, inside = nearest_pixel(cam, c2w, g.means, near)
-    d = depth[row, col]
+    d = depth.reshape(-1)[row * cam.width + col]  # a flat gather (2D gathers are slower on a CPU)
     seen = inside & (d > 0) & (z <= d + jnp.asarray(tolerance, jnp.float32))
     return jnp.where(seen, 0.0, jnp.asarray(g.novelty, jnp.float32))
 
