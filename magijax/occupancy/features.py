@@ -157,6 +157,10 @@ def global_subset(points, valid, n: int, hash_points=None) -> tuple[jax.Array, j
 # ----------------------------------------------------------------------------------------------- kNN
 
 
+KNN_QUERIES = 64  # queries per kNN step: their distance rows stay in cache (1024 at once ran 2.5x slower)
+KNN_BLOCK = 64    # points per block of the two-stage top-k
+
+
 def knn(points, valid, queries, k: int) -> tuple[jax.Array, jax.Array]:
     """Exact k nearest valid points of each query, by brute force.
 
@@ -165,17 +169,45 @@ def knn(points, valid, queries, k: int) -> tuple[jax.Array, jax.Array]:
     Returns:
       ``idx: [Q, k]`` int32 rows of ``points``, nearest first; ``mask: [Q, k]`` bool, False where fewer than k
       points are valid (those idx are arbitrary).
-    Memory is ``Q x P`` floats: callers chunk the queries (`occupancy.model.predict_logits` does).
     Distances use ``|q|^2 - 2 q.p + |p|^2`` (one matmul); in the scene-box frame coordinates are O(1), so the
-    cancellation error (~1e-7) is far below point spacing.
+    cancellation error (~1e-7) is far below point spacing. Queries go ``KNN_QUERIES`` at a time (memory is
+    ``KNN_QUERIES x P`` floats per step). With more than ``8 k`` blocks of ``KNN_BLOCK`` points the top-k is
+    two-stage and still exact: the k nearest points lie in the k blocks of smallest block minimum (a point
+    in any other block has k closer points, one in each of those blocks), so the k best of those blocks'
+    points, taken in index order, are the k best overall, ties to the lower index as in one `lax.top_k`.
     """
     points = jnp.asarray(points, jnp.float32)
     queries = jnp.asarray(queries, jnp.float32)
     if points.shape[0] < k:
         raise ValueError(f"kNN needs at least k = {k} point slots, got {points.shape[0]}")
+    valid = jnp.asarray(valid, bool)
+    n = queries.shape[0]
+    if n <= KNN_QUERIES:
+        return _knn_rows(points, valid, queries, k)
+    steps = -(-n // KNN_QUERIES)
+    padded = jnp.concatenate([queries, jnp.zeros((steps * KNN_QUERIES - n, 3), jnp.float32)])
+    idx, mask = jax.lax.map(lambda q: _knn_rows(points, valid, q, k), padded.reshape(steps, KNN_QUERIES, 3))
+    return idx.reshape(-1, k)[:n], mask.reshape(-1, k)[:n]
+
+
+def _knn_rows(points, valid, queries, k: int) -> tuple[jax.Array, jax.Array]:
+    """`knn` of a few queries at once (the distance rows of all of them)."""
     d2 = (jnp.sum(queries ** 2, -1)[:, None] - 2.0 * queries @ points.T + jnp.sum(points ** 2, -1)[None, :])
     d2 = jnp.where(valid[None, :], jnp.maximum(d2, 0.0), jnp.inf)
-    neg, idx = jax.lax.top_k(-d2, k)
+    q, p = d2.shape
+    blocks = -(-p // KNN_BLOCK)
+    if blocks <= 8 * k:  # up to ~8k points one top-k is faster (measured)
+        neg, idx = jax.lax.top_k(-d2, k)
+        return idx.astype(jnp.int32), jnp.isfinite(neg)
+    if blocks * KNN_BLOCK != p:
+        d2 = jnp.concatenate([d2, jnp.full((q, blocks * KNN_BLOCK - p), jnp.inf, jnp.float32)], 1)
+    d2 = d2.reshape(q, blocks, KNN_BLOCK)
+    _, best_blocks = jax.lax.top_k(-jnp.min(d2, -1), k)
+    best_blocks = jnp.sort(best_blocks, -1)  # index order, so that ties go to the lower index
+    cand = jnp.take_along_axis(d2, best_blocks[..., None], axis=1).reshape(q, k * KNN_BLOCK)
+    neg, pos = jax.lax.top_k(-cand, k)
+    rows = best_blocks[:, :, None] * KNN_BLOCK + jnp.arange(KNN_BLOCK, dtype=jnp.int32)
+    idx = jnp.take_along_axis(rows.reshape(q, -1), pos, axis=1)
     return idx.astype(jnp.int32), jnp.isfinite(neg)
 
 
