@@ -9,7 +9,9 @@ from hypothesis import strategies as st
 from magijax.camera import Camera, look_at, project, world_to_camera
 from magijax.gain import coverage_gain, gain_contribution, gain_weights, mark_observed, visibility
 from magijax.gaussians import Gaussians
-from magijax.splat import NEAR, Render, render
+from magijax import splat
+from magijax.gain import _gain_pixel_weights
+from magijax.splat import NEAR, Render, render, render_contributions
 
 CAM = Camera.from_fov(24, 32, 60.0)
 
@@ -132,6 +134,43 @@ def test_gain_contribution_against_brute_force_and_the_gain_itself():
         np.testing.assert_allclose(float(jnp.dot(nov, contrib)), float(gain), rtol=1e-5)
 
 
+def test_contributions_equal_the_vjp_of_the_render_and_the_footprint_the_float64_alpha_sum():
+    """`splat.render_contributions` (one forward pass, a second pass over the cells) against the VJP of
+    `render` in novelty with the gain's pixel weights, in both modes, one view at a time and vmapped over
+    poses (the CPU lanes and the plain-vmap path of accelerators); its footprint against the float64 sum of
+    each Gaussian's alpha over the image."""
+    rng = np.random.default_rng(11)
+    n = 150
+    means = np.stack([rng.uniform(-2, 2, n), rng.uniform(3, 9, n), rng.uniform(-1.5, 1.5, n)], -1)
+    radii, opacity = rng.uniform(0.05, 0.6, n), rng.uniform(0.0, 1.0, n)
+    g = Gaussians(means=jnp.asarray(means, jnp.float32), radii=jnp.asarray(radii, jnp.float32),
+                  opacity=jnp.asarray(opacity, jnp.float32), novelty=jnp.asarray(rng.uniform(0, 1, n), jnp.float32))
+    eyes = [[0.0, 0.0, 0.0], [1.5, 1.0, 0.5], [-1.0, 2.0, -0.5]]
+    c2w = jnp.stack([look_at(jnp.asarray(e, jnp.float32), jnp.array([0.0, 6.0, 0.0])) for e in eyes])
+    d_th = 4.0
+    for mode in ("fast", "exact"):
+        one = jax.jit(lambda c: render_contributions(g, CAM, c, _gain_pixel_weights, jnp.float32(d_th), mode=mode))
+        many = jax.jit(jax.vmap(lambda c: render_contributions(g, CAM, c, _gain_pixel_weights, jnp.float32(d_th),
+                                                                mode=mode)))(c2w)
+        cfg = splat._Config(mode, NEAR, None, None, splat.DEFAULT_BINS, cpu_map=False)
+        plain = jax.jit(jax.vmap(lambda c: splat._contributor(cfg, _gain_pixel_weights)(
+            g, CAM, c, jnp.float32(d_th))))(c2w)
+        for i in range(len(eyes)):
+            out = one(c2w[i])
+            r, pull = jax.vjp(lambda nov: render(g.replace(novelty=nov), CAM, c2w[i], mode=mode), g.novelty)
+            w = gain_weights(r.depth, d_th)
+            (want,) = pull(Render(novelty=w, alpha=jnp.zeros_like(w), depth=jnp.zeros_like(w)))
+            assert float(jnp.max(want)) > 1.0  # the view sees some of them
+            np.testing.assert_allclose(out.weighted, want, rtol=1e-5, atol=1e-4)
+            np.testing.assert_array_equal(out.render.depth, r.depth)
+            np.testing.assert_array_equal(out.render.alpha, r.alpha)
+            _, a = _brute_weights(means, radii, opacity, CAM, c2w[i])
+            np.testing.assert_allclose(out.footprint, a.sum(axis=(1, 2)), rtol=1e-4, atol=1e-4)
+            for batched in (many, plain):
+                np.testing.assert_allclose(batched.weighted[i], out.weighted, rtol=1e-6, atol=1e-5)
+                np.testing.assert_allclose(batched.footprint[i], out.footprint, rtol=1e-6, atol=1e-5)
+
+
 def _brute_visibility(means, radii, opacity, cam, c2w):
     """float64: per Gaussian, sum_p T_i(p) alpha_i(p) / sum_p alpha_i(p) (`_brute_weights`)."""
     ta, a = _brute_weights(means, radii, opacity, cam, c2w)
@@ -140,9 +179,10 @@ def _brute_visibility(means, radii, opacity, cam, c2w):
 
 
 def test_visibility_against_brute_force():
-    """Random clutter and a front / back pair on one line of sight: within 0.04 of float64 compositing
-    (`fast`, whose depth bins reorder close Gaussians: mean error < 0.01, max 0.15); a Gaussian behind an
-    opaque one of the same screen size is about half visible (the front footprint is a Gaussian profile)."""
+    """Random clutter and a front / back pair on one line of sight: exact mode within 1e-5 of float64
+    compositing (numerator and denominator come from the same cells as the reference's); `fast`, whose
+    depth bins reorder close Gaussians: mean error < 0.01, max 0.15; a Gaussian behind an opaque one of
+    the same screen size is about half visible (the front footprint is a Gaussian profile)."""
     rng = np.random.default_rng(3)
     n = 200  # random clutter at distinct depths in front of a camera at the origin looking along +y
     means = np.stack([rng.uniform(-2, 2, n), rng.uniform(3, 9, n), rng.uniform(-1.5, 1.5, n)], -1)
@@ -155,7 +195,7 @@ def test_visibility_against_brute_force():
     for mode in ("exact", "fast"):
         vis = np.asarray(jax.jit(lambda g, c: visibility(g, CAM, c, mode=mode))(g, c2w))
         if mode == "exact":
-            np.testing.assert_allclose(vis, want, atol=0.04)
+            np.testing.assert_allclose(vis, want, atol=1e-5)
         else:  # depth bins may reorder close Gaussians: a few differ more, the mean error stays small
             np.testing.assert_allclose(vis, want, atol=0.15)
             assert np.abs(vis - want).mean() < 0.01
@@ -169,7 +209,7 @@ def test_visibility_against_brute_force():
         g2 = Gaussians.from_proxies(m2.astype(np.float32), op.astype(np.float32), radii=r2.astype(np.float32))
         g2 = g2.replace(opacity=jnp.asarray(op, jnp.float32))
         vis = np.asarray(visibility(g2, cam, c2w, mode="exact"))
-        np.testing.assert_allclose(vis, _brute_visibility(m2, r2, op, cam, c2w), atol=0.04)
+        np.testing.assert_allclose(vis, _brute_visibility(m2, r2, op, cam, c2w), atol=1e-5)
 
 
 _MARK = jax.jit(lambda g, c2w, depth, tol: mark_observed(g, CAM, c2w, depth, tol))

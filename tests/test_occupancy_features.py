@@ -20,13 +20,16 @@ def brute_knn(points, valid, queries, k):
     return np.where(np.isfinite(np.take_along_axis(d, idx, 1)), idx, -1)
 
 
-@pytest.mark.parametrize("n_valid", [300, 9])
-def test_knn_equals_numpy_brute_force(n_valid):
+@pytest.mark.parametrize("n_points, n_valid, n_queries", [(400, 300, 37), (400, 9, 37), (9000, 8000, 150),
+                                                          (9000, 10, 70)])
+def test_knn_equals_numpy_brute_force(n_points, n_valid, n_queries):
+    """One top-k (400 points) and the two-stage top-k over blocks (9000 points, also with fewer valid points
+    than k), over several query steps with a padded last one."""
     rng = np.random.default_rng(0)
-    points = rng.uniform(-1, 1, (400, 3)).astype(np.float32)
-    valid = np.zeros(400, bool)
-    valid[rng.choice(400, n_valid, replace=False)] = True
-    queries = rng.uniform(-1.2, 1.2, (37, 3)).astype(np.float32)
+    points = rng.uniform(-1, 1, (n_points, 3)).astype(np.float32)
+    valid = np.zeros(n_points, bool)
+    valid[rng.choice(n_points, n_valid, replace=False)] = True
+    queries = rng.uniform(-1.2, 1.2, (n_queries, 3)).astype(np.float32)
     idx, mask = jax.jit(F.knn, static_argnums=3)(points, valid, queries, 16)
     ref = brute_knn(points, valid, queries, 16)
     np.testing.assert_array_equal(np.asarray(mask), ref >= 0)
