@@ -33,20 +33,27 @@ How it runs (no tiles, static shapes, no Python loop over Gaussians or poses; do
      so they never share a pixel: each step is the definition above, evaluated in float32.
    - ``fast``: no sort. Each Gaussian gets one of ``n_bins`` (default 24) depth bins that adapt to the
      view: equal shares of its fragment mass, from the same histogram. Fragments are segment-summed into
-     ``[n_bins, H*W]`` slabs of absorbance ``a = -log(1 - alpha)``, ``a n`` and ``a z``; transmittance at
-     bin starts is an exclusive prefix over bins (a small matmul). A bin contributes
-     ``T_start (1 - exp(-A)) (sum a n / A)``. So transmittance, alpha and whether a pixel has a median
+     ``[n_bins, H*W]`` slabs of absorbance ``a = -log(1 - alpha)``, ``a n`` and ``a z``; one scan over the
+     bins carries each pixel's transmittance (``T_end = T_start exp(-A)``). A bin contributes
+     ``(T_start - T_end) (sum a n / A) = T_start (1 - exp(-A)) (sum a n / A)``. So transmittance, alpha and whether a pixel has a median
      depth are exact; novelty is exact wherever the fragments one bin puts on a pixel share one novelty;
      depth is the absorbance-weighted mean z of the bin where T crosses 0.5.
    Both walk their buffer in chunks and, unbatched, skip the chunks past the view's last block with
-   ``cond``, so a view costs what it uses, not its capacity.
-5. Batching and gradients. ``render`` carries a custom vmap rule: on CPU the views of a batch run as two
-   independent sequential loops (`lax.map`; each view's slabs stay in cache and its unused capacity is
-   skipped: 2.4x faster than a plain vmap on the benchmark), on other platforms (GPU) it is a plain
-   vmap. Results are the same either way, also under `shard_map`. Reverse-mode AD (`jax.grad`,
+   ``cond``, so a view costs what it uses, not its capacity. A block's parameters come from one packed
+   row per Gaussian (`_block_table`), one gather per block.
+5. Batching and gradients. ``render`` carries a custom vmap rule: on CPU the views of a batch run one
+   after another (`lax.map`; each view's slabs stay in cache and its unused capacity is skipped: 2.4x
+   faster than a plain vmap on the benchmark), on other platforms (GPU) it is a plain vmap. Results are the same either way, also under `shard_map`. Reverse-mode AD (`jax.grad`,
    `jax.vjp`) goes through the plain per-view program (a custom_vjp), so both modes are differentiable
    in opacity away from the 0.99 clip and the 1/255 cut (they are jumps); forward-mode (`jax.jvp`) is not
    supported.
+6. Contributions (`render_contributions`). The novelty image is linear in novelty, so what Gaussian i gives
+   any weighted sum ``sum_p W(p) novelty(p)`` (W from the finished depth and alpha) is ``sum_f W(p_f) x d
+   novelty(p_f) / d n_i`` over its fragments f: ``T alpha`` per cell in exact mode (kept from its ordered
+   pass), ``factor(bin, p) a`` in fast mode (the bin's ``(T_start - T_end) / A``; the chunks' cells are
+   recomputed, which is cheaper than keeping them). A second pass over the same chunks sums them per
+   block (a block has one owner) into the Gaussian, with the footprint mass ``sum_f alpha_f``. This is
+   the VJP of the render in novelty, computed forward (docs/renderer.md measures both).
 
 ``fast`` is the default (`DEFAULT_MODE`), and the planner's: its accuracy against the float64 reference
 is tested in tests/test_splat.py and measured in docs/renderer.md.
@@ -74,7 +81,6 @@ DEFAULT_BINS = 24
 FAST_CHUNK = 1024  # fast mode: blocks per scan step (16384 cells)
 EXACT_CHUNK = 128  # exact mode: blocks per skippable chunk of scan steps
 EXACT_UNROLL = 1   # exact mode: scan steps per loop iteration (2 brings the carry copies back)
-CPU_LANES = 2      # CPU batching: independent sequential lanes (XLA:CPU runs them on separate cores)
 
 
 class Render(NamedTuple):
@@ -605,9 +611,9 @@ def _contrib_view(cfg: _Config, weights, skip: bool, g, cam: Camera, c2w, weight
 
 
 def _batch_rule(single, plain, axis_size, in_batched, *args, cpu_map: bool = True):
-    """vmap rule. On CPU, views run one after another (`lax.map`, in CPU_LANES independent loops): each
-    view's fragments and slabs then stay in cache and `cond` skips its unused capacity; a plain vmap of the
-    same program took 2.4x longer on the benchmark (docs/renderer.md). On other platforms (GPU), a plain
+    """vmap rule. On CPU, views run one after another (`lax.map`): each view's fragments and slabs then stay
+    in cache and `cond` skips its unused capacity; a plain vmap of the same program took 2.4x longer on the
+    benchmark (docs/renderer.md). On other platforms (GPU), a plain
     vmap of ``plain`` (the per-view program without skipping), which is what they want."""
     leaves, tree = jax.tree_util.tree_flatten(args)
     flags = jax.tree_util.tree_leaves(in_batched)
@@ -618,14 +624,7 @@ def _batch_rule(single, plain, axis_size, in_batched, *args, cpu_map: bool = Tru
         return jax.tree_util.tree_unflatten(tree, [next(it) if b else x for x, b in zip(leaves, flags)])
 
     def cpu(*xs):
-        one = lambda xs: single(*rebuild(xs))  # noqa: E731
-        lanes = max(1, min(CPU_LANES, axis_size))
-        if lanes == 1:
-            return jax.lax.map(one, list(xs))
-        # independent sequential loops over slices of the batch: the executor can run them concurrently
-        bounds = [axis_size * i // lanes for i in range(lanes + 1)]
-        parts = [jax.lax.map(one, [x[lo:hi] for x in xs]) for lo, hi in zip(bounds[:-1], bounds[1:])]
-        return jax.tree_util.tree_map(lambda *p: jnp.concatenate(p), *parts)
+        return jax.lax.map(lambda xs: single(*rebuild(xs)), list(xs))
 
     def other(*xs):
         return jax.vmap(lambda *xs: plain(*rebuild(xs)))(*xs)

@@ -232,18 +232,22 @@ def test_observe_marks_against_the_rendered_and_sensor_depth_and_fades():
 
 
 def test_observe_renders_the_gaussians_once_per_real_view(monkeypatch):
-    """Marking and fading share one render: counted while tracing, with the default and the authors' rules."""
+    """Marking and fading share one render (`render`, or `render_contributions` when fading): counted while
+    tracing, with the default and the authors' rules."""
     _, _, state, belief, _ = setup()
     calls = []
 
-    def counting(*a, **k):
-        calls.append(1)
-        return render(*a, **k)
+    def counting(fn):
+        def counted(*a, **k):
+            calls.append(fn.__name__)
+            return fn(*a, **k)
+        return counted
 
     import magijax.gain
+    from magijax.splat import render_contributions
 
-    monkeypatch.setattr(magijax.gain, "render", counting)
-    monkeypatch.setattr(imagine, "render", counting)
+    monkeypatch.setattr(magijax.gain, "render_contributions", counting(render_contributions))
+    monkeypatch.setattr(imagine, "render", counting(render))
     pose = c2w_from_angles(jnp.array([-6.0, 0.0, 5.0]), 0.0, 10.0)
     for cfg in (ImagineConfig(backend=ORACLE), ImagineConfig(backend=ORACLE, **imagine.AUTHORS)):
         calls.clear()
