@@ -4,12 +4,16 @@
     python experiments/behaviour_check.py run --src /tmp/before --out runs/check/before
     python experiments/behaviour_check.py run --src .           --out runs/check/after
     python experiments/behaviour_check.py compare runs/check/before runs/check/after [--json out.json]
+    python experiments/behaviour_check.py compare-results before.json after.json   # two benchmark result files
 
 `run` calls ``python -m magijax.cli explore`` of the checkout ``--src`` (PYTHONPATH) for every policy on
 each scene (default: castle_60m and vizdoom_my_way_home, start 0, 20 steps, cpu preset), pinned to one core
 with single-threaded XLA so that both sides run the same arithmetic, and keeps each metrics.json.
 `compare` reports, per episode, whether the coverage, poses, actions and imagined gains are identical and
-the largest coverage difference. Finished episodes are skipped on a rerun.
+the largest coverage difference. Finished episodes are skipped on a rerun. `compare-results` does the same
+for two result files of experiments/benchmark.py (the same episodes run by two code versions): per episode
+whether the coverage list is identical and its AUC / final coverage on both sides, then per policy the
+means and the paired magician - greedy difference on both sides.
 """
 
 from __future__ import annotations
@@ -73,6 +77,41 @@ def compare(args) -> int:
     return 0 if same_all else 1
 
 
+def compare_results(args) -> int:
+    import numpy as np
+
+    def rows(path):
+        return {(e["scene"], e["policy"], e["start"]): e for e in json.loads(Path(path).read_text())["episodes"]}
+
+    a, b = rows(args.a), rows(args.b)
+    keys = sorted(set(a) & set(b))
+    print(f"{len(keys)} episodes in both ({len(a)} in {args.a}, {len(b)} in {args.b})\n")
+    print("| scene | policy | start | coverage | AUC a / b | final a / b |")
+    print("|---|---|---|---|---|---|")
+    same_n = 0
+    for k in keys:
+        same = a[k]["coverage"] == b[k]["coverage"]
+        same_n += same
+        print(f"| {k[0]} | {k[1]} | {k[2]} | {'identical' if same else 'differs'} | {a[k]['auc']:.3f} / "
+              f"{b[k]['auc']:.3f} | {a[k]['final_coverage']:.3f} / {b[k]['final_coverage']:.3f} |")
+    print(f"\nidentical coverage: {same_n} of {len(keys)}\n")
+    print("| policy | episodes | AUC a | AUC b | final a | final b |")
+    print("|---|---|---|---|---|---|")
+    for pol in dict.fromkeys(k[1] for k in keys):
+        ks = [k for k in keys if k[1] == pol]
+        m = lambda side, f: np.mean([side[k][f] for k in ks])  # noqa: E731
+        print(f"| {pol} | {len(ks)} | {m(a, 'auc'):.3f} | {m(b, 'auc'):.3f} | {m(a, 'final_coverage'):.3f} | "
+              f"{m(b, 'final_coverage'):.3f} |")
+    pairs = [k for k in keys if k[1] == "magician" and (k[0], "greedy", k[2]) in a and (k[0], "greedy", k[2]) in b]
+    if pairs:
+        for name, side in (("a", a), ("b", b)):
+            d_auc = [side[k]["auc"] - side[(k[0], "greedy", k[2])]["auc"] for k in pairs]
+            d_fin = [side[k]["final_coverage"] - side[(k[0], "greedy", k[2])]["final_coverage"] for k in pairs]
+            print(f"\nmagician - greedy ({name}): AUC {100 * np.mean(d_auc):+.1f} pp, final {100 * np.mean(d_fin):+.1f} pp, "
+                  f"magician higher AUC in {sum(x > 0 for x in d_auc)} of {len(pairs)}")
+    return 0
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -87,9 +126,14 @@ def main():
     c.add_argument("a")
     c.add_argument("b")
     c.add_argument("--json", default=None, help="also write the comparison (with both coverage lists) here")
+    c = sub.add_parser("compare-results")
+    c.add_argument("a")
+    c.add_argument("b")
     args = ap.parse_args()
     if args.cmd == "run":
         run(args)
+    elif args.cmd == "compare-results":
+        sys.exit(compare_results(args))
     else:
         sys.exit(compare(args))
 

@@ -143,7 +143,7 @@ def world_to_camera(c2w, points) -> jax.Array:
 
 def _camera_xyz(c2w, points) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Camera-frame x, y, z ``[...]`` of world points ``[..., 3]``: ``R^T (p - t)`` written out per
-    component (a ``[N, 3] @ [3, 3]`` matmul ran 10x slower on a CPU: its minor axis of 3 does not
+    component (an ``[N, 3] @ [3, 3]`` matmul ran far slower on a CPU: its minor axis of 3 does not
     vectorise)."""
     c2w = jnp.asarray(c2w, jnp.float32)
     rot, t = c2w[:3, :3], c2w[:3, 3]

@@ -6,9 +6,9 @@ the camera) lets the closed loop fade the novelty of Gaussians a real view looke
 
 Both the gain and the rendered novelty image are linear in the Gaussians' novelty, so what one Gaussian
 contributes to a weighted pixel sum of the novelty image, ``d/d n_i sum_p W(p) novelty(p)``, does not
-depend on the novelty itself: `novelty_contribution` computes it (one forward pass of the renderer, `splat.render_contributions`) and
-is the one implementation behind the planner's view cache (`gain_contribution`, W = the gain's pixel weights) and
-`visibility` (W = 1).
+depend on the novelty itself: `novelty_contribution` computes it (one forward pass of the renderer,
+`splat.render_contributions`) and is the one implementation behind the planner's view cache
+(`gain_contribution`, W = the gain's pixel weights) and `visibility` (W = 1).
 """
 
 from __future__ import annotations

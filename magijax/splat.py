@@ -35,25 +35,26 @@ How it runs (no tiles, static shapes, no Python loop over Gaussians or poses; do
      view: equal shares of its fragment mass, from the same histogram. Fragments are segment-summed into
      ``[n_bins, H*W]`` slabs of absorbance ``a = -log(1 - alpha)``, ``a n`` and ``a z``; one scan over the
      bins carries each pixel's transmittance (``T_end = T_start exp(-A)``). A bin contributes
-     ``(T_start - T_end) (sum a n / A) = T_start (1 - exp(-A)) (sum a n / A)``. So transmittance, alpha and whether a pixel has a median
-     depth are exact; novelty is exact wherever the fragments one bin puts on a pixel share one novelty;
-     depth is the absorbance-weighted mean z of the bin where T crosses 0.5.
+     ``(T_start - T_end) (sum a n / A) = T_start (1 - exp(-A)) (sum a n / A)``. So transmittance, alpha
+     and whether a pixel has a median depth are exact; novelty is exact wherever the fragments one bin
+     puts on a pixel share one novelty; depth is the absorbance-weighted mean z of the bin where T
+     crosses 0.5.
    Both walk their buffer in chunks and, unbatched, skip the chunks past the view's last block with
    ``cond``, so a view costs what it uses, not its capacity. A block's parameters come from one packed
    row per Gaussian (`_block_table`), one gather per block.
 5. Batching and gradients. ``render`` carries a custom vmap rule: on CPU the views of a batch run one
    after another (`lax.map`; each view's slabs stay in cache and its unused capacity is skipped: 2.4x
-   faster than a plain vmap on the benchmark), on other platforms (GPU) it is a plain vmap. Results are the same either way, also under `shard_map`. Reverse-mode AD (`jax.grad`,
-   `jax.vjp`) goes through the plain per-view program (a custom_vjp), so both modes are differentiable
-   in opacity away from the 0.99 clip and the 1/255 cut (they are jumps); forward-mode (`jax.jvp`) is not
-   supported.
+   faster than a plain vmap on the benchmark), on other platforms (GPU) it is a plain vmap. Results are
+   the same either way, also under `shard_map`. Reverse-mode AD (`jax.grad`, `jax.vjp`) goes through the
+   plain per-view program (a custom_vjp), so both modes are differentiable in opacity away from the 0.99
+   clip and the 1/255 cut (they are jumps); forward-mode (`jax.jvp`) is not supported.
 6. Contributions (`render_contributions`). The novelty image is linear in novelty, so what Gaussian i gives
    any weighted sum ``sum_p W(p) novelty(p)`` (W from the finished depth and alpha) is ``sum_f W(p_f) x d
    novelty(p_f) / d n_i`` over its fragments f: ``T alpha`` per cell in exact mode (kept from its ordered
    pass), ``factor(bin, p) a`` in fast mode (the bin's ``(T_start - T_end) / A``; the chunks' cells are
    recomputed, which is cheaper than keeping them). A second pass over the same chunks sums them per
    block (a block has one owner) into the Gaussian, with the footprint mass ``sum_f alpha_f``. This is
-   the VJP of the render in novelty, computed forward (docs/renderer.md measures both).
+   the VJP of the render in novelty, computed forward (docs/speed.md).
 
 ``fast`` is the default (`DEFAULT_MODE`), and the planner's: its accuracy against the float64 reference
 is tested in tests/test_splat.py and measured in docs/renderer.md.
@@ -291,7 +292,7 @@ class _Blocks(NamedTuple):
 
 def _block_table(sc: _Screen, novelty, layout: _Layout, width: int) -> jax.Array:
     """``[N, 10]`` float32: every Gaussian's block parameters in one row (int fields as their bits), so that
-    a chunk of blocks gathers one row per block instead of one value per field (3x fewer gather loops)."""
+    a chunk of blocks gathers one row per block instead of one value per field."""
     slot0 = sc.row0 * width + sc.col0
     if layout.plane is not None:
         slot0 = slot0 + layout.plane
@@ -373,7 +374,8 @@ def _skippable_ys(skip: bool, needed, work, carry, dead, axes: frozenset = froze
 def _composite_fast(sc: _Screen, novelty, layout: _Layout, n: int, hw: int, width: int, n_bins: int,
                     skip: bool, axes: frozenset = frozenset(), with_novelty: bool = True, with_factor: bool = False):
     """Fast-mode images ``[hw]`` (novelty, alpha, depth), the per-bin novelty factor ``[bins, hw + 1]``
-    (`_resolve_bins`; None without ``with_factor``) and the block table (`_block_table`, for the second pass of `_fast_weights`).
+    (`_resolve_bins`; None without ``with_factor``) and the block table (`_block_table`, for the second
+    pass of `_fast_weights`).
     ``with_novelty=False`` leaves out the novelty slab (the novelty image is then 0)."""
     size = n_bins * (hw + 1)
     steps = layout.mark.shape[-1] // FAST_CHUNK
@@ -435,8 +437,8 @@ def _resolve_bins(A, AN, AZ, hw: int, with_factor: bool = False, axes: frozenset
     with ``with_factor`` the novelty factor ``[bins, hw + 1]`` (else None). One scan over the bins carries
     the transmittance ``T``: a bin takes ``T_end = T_start e^-A`` and gives ``factor AN`` of novelty with
     ``factor = (T_start - T_end) / A = T_start (1 - e^-A) / A`` (so ``d novelty / d AN = factor``); the
-    median depth is ``AZ / A`` of the bin where T crosses 0.5. (Per-pixel carries stay in cache: 1.7x
-    faster than whole-slab array expressions.)"""
+    median depth is ``AZ / A`` of the bin where T crosses 0.5. (Per-pixel carries stay in cache: faster
+    than whole-slab array expressions with a prefix matmul.)"""
     def step(carry, x):
         t, nov, z_cross, a_cross = carry
         a, an, az = x
@@ -726,7 +728,7 @@ def render_contributions(g, cam: Camera, c2w, weights, weight_args=None, mode: s
     novelty. The render keeps its cells; once its images are done, a second pass over those cells sums
     ``W(p) x d novelty(p) / d n_i`` per fragment into its Gaussian: ``T_i alpha_i`` per pixel in exact mode,
     ``factor(bin_i, p) a_i(p)`` in fast mode (the bin's transmittance share, see the module docstring). It
-    equals the VJP of `render` in ``n`` (tested) at about a third of its cost. ``footprint_i = sum_p
+    equals the VJP of `render` in ``n`` (tested) and costs less. ``footprint_i = sum_p
     alpha_i(p)`` comes from the same cells. In fast mode the returned render's novelty image is not
     computed (0): `weighted` replaces it.
 

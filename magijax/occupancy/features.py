@@ -157,7 +157,7 @@ def global_subset(points, valid, n: int, hash_points=None) -> tuple[jax.Array, j
 # ----------------------------------------------------------------------------------------------- kNN
 
 
-KNN_QUERIES = 64  # queries per kNN step: their distance rows stay in cache (1024 at once ran 2.5x slower)
+KNN_QUERIES = 64  # queries per kNN step: their distance rows stay in cache (1024 at once ran slower)
 KNN_BLOCK = 64    # points per block of the two-stage top-k
 
 
