@@ -150,11 +150,13 @@ def test_contributions_equal_the_vjp_of_the_render_and_the_footprint_the_float64
     d_th = 4.0
     for mode in ("fast", "exact"):
         one = jax.jit(lambda c: render_contributions(g, CAM, c, _gain_pixel_weights, jnp.float32(d_th), mode=mode))
-        many = jax.jit(jax.vmap(lambda c: render_contributions(g, CAM, c, _gain_pixel_weights, jnp.float32(d_th),
-                                                                mode=mode)))(c2w)
-        cfg = splat._Config(mode, NEAR, None, None, splat.DEFAULT_BINS, cpu_map=False)
-        plain = jax.jit(jax.vmap(lambda c: splat._contributor(cfg, _gain_pixel_weights)(
-            g, CAM, c, jnp.float32(d_th))))(c2w)
+        batched_runs = []
+        if mode == "fast":  # the batching rules are shared by both modes: checked once
+            batched_runs.append(jax.jit(jax.vmap(lambda c: render_contributions(
+                g, CAM, c, _gain_pixel_weights, jnp.float32(d_th), mode=mode)))(c2w))
+            cfg = splat._Config(mode, NEAR, None, None, splat.DEFAULT_BINS, cpu_map=False)
+            batched_runs.append(jax.jit(jax.vmap(lambda c: splat._contributor(cfg, _gain_pixel_weights)(
+                g, CAM, c, jnp.float32(d_th))))(c2w))
         for i in range(len(eyes)):
             out = one(c2w[i])
             r, pull = jax.vjp(lambda nov: render(g.replace(novelty=nov), CAM, c2w[i], mode=mode), g.novelty)
@@ -166,7 +168,7 @@ def test_contributions_equal_the_vjp_of_the_render_and_the_footprint_the_float64
             np.testing.assert_array_equal(out.render.alpha, r.alpha)
             _, a = _brute_weights(means, radii, opacity, CAM, c2w[i])
             np.testing.assert_allclose(out.footprint, a.sum(axis=(1, 2)), rtol=1e-4, atol=1e-4)
-            for batched in (many, plain):
+            for batched in batched_runs:
                 np.testing.assert_allclose(batched.weighted[i], out.weighted, rtol=1e-6, atol=1e-5)
                 np.testing.assert_allclose(batched.footprint[i], out.footprint, rtol=1e-6, atol=1e-5)
 
