@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import json
 import os
 import platform
@@ -138,7 +139,7 @@ def run(args) -> dict:
         key = jax.random.PRNGKey(t)
         refresh = jax.jit(lambda g, b, k: imagine.refresh(st.rules, g, b, k))
         parts["refresh"].append(median_time(lambda: refresh(g, belief, key), args.repeats))
-        no_train = dataclasses_replace(st.rules, online_lr=0.0)
+        no_train = dataclasses.replace(st.rules, online_lr=0.0)
         refresh0 = jax.jit(lambda g, b, k: imagine.refresh(no_train, g, b.replace(opt_state=None), k))
         t_query_rules = median_time(lambda: refresh0(g, belief, key), args.repeats)
         parts["online_step"].append(parts["refresh"][-1] - t_query_rules)
@@ -169,12 +170,6 @@ def run(args) -> dict:
     out["machine"] = (f"{platform.processor() or platform.machine()} {os.cpu_count()} cores, {dev.platform}, "
                       f"jax {jax.__version__}")
     return out
-
-
-def dataclasses_replace(obj, **kw):
-    import dataclasses
-
-    return dataclasses.replace(obj, **kw)
 
 
 def table(runs: list[dict]) -> str:

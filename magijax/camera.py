@@ -165,11 +165,14 @@ def project(cam: Camera, points_cam) -> tuple[jax.Array, jax.Array]:
     keeps z = 0 from producing inf.
     """
     p = jnp.asarray(points_cam, jnp.float32)
-    z = p[..., 2]
+    u, v = _project_xyz(cam, p[..., 0], p[..., 1], p[..., 2])
+    return jnp.stack([u, v], axis=-1), p[..., 2]
+
+
+def _project_xyz(cam: Camera, x, y, z) -> tuple[jax.Array, jax.Array]:
+    """`project` of camera-frame components: image coordinates (u, v)."""
     zs = jnp.where(jnp.abs(z) < 1e-12, 1e-12, z)
-    u = cam.fx * p[..., 0] / zs + cam.cx
-    v = cam.fy * p[..., 1] / zs + cam.cy
-    return jnp.stack([u, v], axis=-1), z
+    return cam.fx * x / zs + cam.cx, cam.fy * y / zs + cam.cy
 
 
 def nearest_pixel(cam: Camera, c2w, points, near: float = NEAR):
@@ -181,9 +184,7 @@ def nearest_pixel(cam: Camera, c2w, points, near: float = NEAR):
     clipped coordinates, so the int32 cast never overflows for points far off-axis.
     """
     x, y, z = _camera_xyz(c2w, points)
-    zs = jnp.where(jnp.abs(z) < 1e-12, 1e-12, z)  # as `project`
-    u = cam.fx * x / zs + cam.cx
-    v = cam.fy * y / zs + cam.cy
+    u, v = _project_xyz(cam, x, y, z)
     h, w = cam.height, cam.width
     col = jnp.floor(jnp.clip(u, -1.0, w)).astype(jnp.int32)
     row = jnp.floor(jnp.clip(v, -1.0, h)).astype(jnp.int32)

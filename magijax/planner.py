@@ -43,8 +43,8 @@ slots or illegal moves), ``render_batch`` views per iteration (one at a time on 
 render costs more per view). With ``view_cache`` (default) a search renders each distinct pose once: the
 gain is linear in novelty, so one forward pass of the renderer (`gain.gain_contribution`) gives
 ``contrib = d gain / d novelty [N]`` and the gain of that pose for any beam is ``<novelty_b, contrib>``;
-the median depth for `mark_observed` is cached with it. Drone beams keep proposing the same poses (about 160-220 distinct poses among 690 valid
-candidates at N_b = N_d = 10), so this renders 3-4x fewer views.
+the median depth for `mark_observed` is cached with it. Drone beams keep proposing the same poses (about
+160-220 distinct poses among 690 valid candidates at N_b = N_d = 10), so this renders 3-4x fewer views.
 """
 
 from __future__ import annotations

@@ -355,12 +355,7 @@ def _skippable(skip: bool, needed, work, carry, axes: frozenset = frozenset()):
     Skipping makes a view's cost follow the fragments it actually has, not the capacity; it is only worth
     it where ``cond`` really branches (unbatched), so the batched path passes ``skip=False``. ``axes``:
     the shard_map axes the view's inputs vary over (see `_vary`)."""
-    if not skip:
-        return work(carry)
-    return jax.lax.cond(needed, lambda c: _vary(work(c), axes), lambda c: _vary(c, axes), carry)
-
-
-# ------------------------------------------------------------------------------------------ composite
+    return _skippable_ys(skip, needed, lambda c: (work(c), None), carry, None, axes)[0]
 
 
 def _skippable_ys(skip: bool, needed, work, carry, dead, axes: frozenset = frozenset()):
@@ -371,11 +366,14 @@ def _skippable_ys(skip: bool, needed, work, carry, dead, axes: frozenset = froze
     return jax.lax.cond(needed, lambda c: _vary(work(c), axes), lambda c: _vary((c, dead), axes), carry)
 
 
+# ------------------------------------------------------------------------------------------ composite
+
+
 def _composite_fast(sc: _Screen, novelty, layout: _Layout, n: int, hw: int, width: int, n_bins: int,
                     skip: bool, axes: frozenset = frozenset(), with_novelty: bool = True, with_factor: bool = False):
     """Fast-mode images ``[hw]`` (novelty, alpha, depth), the per-bin novelty factor ``[bins, hw + 1]``
     (`_resolve_bins`; None without ``with_factor``) and the block table (`_block_table`, for the second
-    pass of `_fast_weights`).
+    pass, `_weights_pass`).
     ``with_novelty=False`` leaves out the novelty slab (the novelty image is then 0)."""
     size = n_bins * (hw + 1)
     steps = layout.mark.shape[-1] // FAST_CHUNK
@@ -413,25 +411,6 @@ def _fast_chunk(table, layout: _Layout, n: int, width: int, size: int, k, last):
     return keys, gid, b, slot.reshape(-1), alpha, _absorbance(alpha)
 
 
-def _fast_weights(table, layout: _Layout, q, n: int, width: int, size: int, skip: bool, axes: frozenset):
-    """Second pass of fast mode (`render_contributions`): the chunks' cells again, and per Gaussian
-    ``(sum_f q[slot_f] a_f, sum_f alpha_f)`` ``[N]`` over its fragments f; ``q [size + 1]`` is the flat
-    per-slot factor (0 at the dead slot)."""
-    steps = layout.mark.shape[-1] // FAST_CHUNK
-
-    def step(carry, k):
-        def work(carry):
-            w, f, last = carry
-            keys, gid, _, slot, alpha, a = _fast_chunk(table, layout, n, width, size, k, last)
-            wb = jnp.sum(q[slot].reshape(a.shape) * a, axis=-1)  # a block's cells have one owner
-            return w.at[gid].add(wb), f.at[gid].add(jnp.sum(alpha, axis=-1)), keys[-1]
-        return _skippable(skip, k * FAST_CHUNK < layout.total, work, carry, axes), None
-
-    zeros = jnp.zeros(n, jnp.float32)
-    (w, f, _), _ = jax.lax.scan(step, _vary((zeros, zeros, jnp.int32(-1)), axes), jnp.arange(steps, dtype=jnp.int32))
-    return w, f
-
-
 def _resolve_bins(A, AN, AZ, hw: int, with_factor: bool = False, axes: frozenset = frozenset()):
     """Images ``[hw]`` (novelty, alpha, depth) from the ``[bins, hw + 1]`` slabs (module docstring, 4), and
     with ``with_factor`` the novelty factor ``[bins, hw + 1]`` (else None). One scan over the bins carries
@@ -463,7 +442,7 @@ def _composite_exact(sc: _Screen, novelty, layout: _Layout, ranked, hw: int, wid
     never share a pixel and a step is exact on its own (batching several blocks per step needs a pairwise
     same-pixel mask, which measured 3x slower here than the extra loop steps). Steps are grouped in
     chunks of EXACT_CHUNK so that unused capacity is skipped a chunk at a time. Returns the images ``[hw]``
-    and, with ``keep``, every block's cells for `_exact_weights`: (slot, T alpha, alpha) ``[chunks,
+    and, with ``keep``, every block's cells for `_weights_pass`: (slot, T alpha, alpha) ``[chunks,
     EXACT_CHUNK, BLOCK]`` and owners ``[chunks, EXACT_CHUNK]``."""
     chunks = layout.mark.shape[-1] // EXACT_CHUNK
     table = _block_table(sc, novelty, layout, width)
@@ -502,27 +481,23 @@ def _composite_exact(sc: _Screen, novelty, layout: _Layout, ranked, hw: int, wid
     return nov[:hw], 1.0 - jnp.exp(log_t[:hw]), dep[:hw], cells
 
 
-def _weights_pass(cells, q, n: int, per_step: int, total, skip: bool, axes: frozenset):
-    """Second pass over the kept cells: ``(sum_f q[slot_f] v_f, sum_f alpha_f)`` per Gaussian ``[N]`` over
-    its fragments f, where ``v`` is the cells' stored value (fast: absorbance; exact: T alpha) and ``q`` the
-    flat per-slot factor, 0 at the dead slot. ``per_step`` blocks per step (cells ``[steps, ...]``)."""
-    slot, val, alpha, gid = cells
-    steps = gid.shape[0]
-
-    def step(carry, x):
-        k, s, v, al, gd = x
-
+def _weights_pass(chunk_cells, steps: int, per_step: int, q, n: int, total, skip: bool, axes: frozenset):
+    """Second pass of `render_contributions`: per Gaussian ``(sum_f q[slot_f] v_f, sum_f alpha_f)`` ``[N]``
+    over its fragments f, ``steps`` chunks of ``per_step`` blocks (the chunks past ``total`` blocks skipped).
+    ``chunk_cells(k, last) -> (slot, v [M, BLOCK], alpha [M, BLOCK], owners [M], last)`` gives chunk k's
+    cells (fast mode recomputes them, with ``last`` the owner carried between chunks; exact mode reads the
+    kept ones); ``v`` is absorbance (fast) or ``T alpha`` (exact); ``q`` is the flat per-slot factor, 0 at
+    the dead slot."""
+    def step(carry, k):
         def work(carry):
-            w, f = carry
-            gd_ = gd.reshape(-1)
-            wb = (q[s] * v).reshape(gd_.shape[0], -1).sum(-1)  # one Gaussian per block: sum its lanes
-            fb = al.reshape(gd_.shape[0], -1).sum(-1)
-            return w.at[gd_].add(wb), f.at[gd_].add(fb)
+            w, f, last = carry
+            slot, v, alpha, gid, last = chunk_cells(k, last)
+            wb = jnp.sum(q[slot].reshape(v.shape) * v, axis=-1)  # a block's cells have one owner
+            return w.at[gid].add(wb), f.at[gid].add(jnp.sum(alpha, axis=-1)), last
         return _skippable(skip, k * per_step < total, work, carry, axes), None
 
     zeros = jnp.zeros(n, jnp.float32)
-    (w, f), _ = jax.lax.scan(step, _vary((zeros, zeros), axes),
-                             (jnp.arange(steps, dtype=jnp.int32), slot, val, alpha, gid))
+    (w, f, _), _ = jax.lax.scan(step, _vary((zeros, zeros, jnp.int32(-1)), axes), jnp.arange(steps, dtype=jnp.int32))
     return w, f
 
 
@@ -554,7 +529,8 @@ def _render_view(cfg: _Config, skip: bool, g, cam: Camera, c2w) -> Render:
 
 
 def _view(cfg: _Config, skip: bool, g, cam: Camera, c2w, keep: bool = False, with_novelty: bool = True):
-    """(`Render`, what the second pass of `_contrib_view` needs, or None without ``keep``)."""
+    """(`Render`, what the second pass of `_contrib_view` needs: (block table or kept cells, layout, novelty
+    factor or None, shard_map axes); None without ``keep``)."""
     n = g.means.shape[-2]
     c, max_blocks = _capacities(cam, n, cfg.max_visible, cfg.max_fragments)
     hw = cam.height * cam.width
@@ -565,11 +541,11 @@ def _view(cfg: _Config, skip: bool, g, cam: Camera, c2w, keep: bool = False, wit
         layout, _ = _fast_layout(sc, max_blocks, cfg.n_bins, hw, skip, axes)
         nov, alpha, depth, factor, table = _composite_fast(sc, g.novelty, layout, n, hw, cam.width, cfg.n_bins,
                                                            skip, axes, with_novelty, keep)
-        extra = ("fast", table, layout, factor, axes)
+        extra = (table, layout, factor, axes)
     else:
         layout, ranked, _ = _exact_layout(sc, c, max_blocks)
         nov, alpha, depth, cells = _composite_exact(sc, g.novelty, layout, ranked, hw, cam.width, skip, axes, keep)
-        extra = ("exact", cells, layout, None, axes)
+        extra = (cells, layout, None, axes)
     shape = (cam.height, cam.width)
     r = Render(novelty=nov.reshape(shape), alpha=alpha.reshape(shape), depth=depth.reshape(shape))
     return r, (extra if keep else None)
@@ -596,16 +572,23 @@ def _contrib_view(cfg: _Config, weights, skip: bool, g, cam: Camera, c2w, weight
     Gaussian (fast: the chunks' cells are recomputed, cheaper than storing them; exact: the render keeps
     each cell's ``T alpha``, which only its depth-ordered pass knows)."""
     n = g.means.shape[-2]
-    r, (mode, data, layout, factor, axes) = _view(cfg, skip, g, cam, c2w, keep=True,
-                                                  with_novelty=cfg.mode != "fast")
+    r, (data, layout, factor, axes) = _view(cfg, skip, g, cam, c2w, keep=True, with_novelty=cfg.mode != "fast")
     w = jnp.asarray(weights(r, weight_args), jnp.float32).reshape(-1)
-    if mode == "fast":  # factor(bin, p) W(p) per slot; the dead slot is bins (hw + 1)
+    if cfg.mode == "fast":  # factor(bin, p) W(p) per slot; the dead slot is bins (hw + 1)
         per_bin = factor * jnp.concatenate([w, jnp.zeros(1, jnp.float32)])[None, :]
         q = jnp.concatenate([per_bin.reshape(-1), jnp.zeros(1, jnp.float32)])
-        weighted, footprint = _fast_weights(data, layout, q, n, cam.width, q.shape[0] - 1, skip, axes)
+
+        def chunk_cells(k, last):
+            keys, gid, _, slot, alpha, a = _fast_chunk(data, layout, n, cam.width, q.shape[0] - 1, k, last)
+            return slot, a, alpha, gid, keys[-1]
+        steps, per_step = layout.mark.shape[-1] // FAST_CHUNK, FAST_CHUNK
     else:  # W(p) per pixel; the dead slot is hw
         q = jnp.concatenate([w, jnp.zeros(1, jnp.float32)])
-        weighted, footprint = _weights_pass(data, q, n, EXACT_CHUNK, layout.total, skip, axes)
+
+        def chunk_cells(k, last):
+            return (*(x[k] for x in data), last)
+        steps, per_step = data[0].shape[0], EXACT_CHUNK
+    weighted, footprint = _weights_pass(chunk_cells, steps, per_step, q, n, layout.total, skip, axes)
     return Contributions(render=r, weighted=weighted, footprint=footprint)
 
 
@@ -615,8 +598,8 @@ def _contrib_view(cfg: _Config, weights, skip: bool, g, cam: Camera, c2w, weight
 def _batch_rule(single, plain, axis_size, in_batched, *args, cpu_map: bool = True):
     """vmap rule. On CPU, views run one after another (`lax.map`): each view's fragments and slabs then stay
     in cache and `cond` skips its unused capacity; a plain vmap of the same program took 2.4x longer on the
-    benchmark (docs/renderer.md). On other platforms (GPU), a plain
-    vmap of ``plain`` (the per-view program without skipping), which is what they want."""
+    benchmark (docs/renderer.md). On other platforms (GPU), a plain vmap of ``plain`` (the per-view program
+    without skipping), which is what they want."""
     leaves, tree = jax.tree_util.tree_flatten(args)
     flags = jax.tree_util.tree_leaves(in_batched)
     xs = [x for x, b in zip(leaves, flags) if b]
