@@ -196,7 +196,7 @@ def _knn_rows(points, valid, queries, k: int) -> tuple[jax.Array, jax.Array]:
     d2 = jnp.where(valid[None, :], jnp.maximum(d2, 0.0), jnp.inf)
     q, p = d2.shape
     blocks = -(-p // KNN_BLOCK)
-    if blocks <= 8 * k:  # up to ~8k points one top-k is faster (measured)
+    if blocks <= 8 * k:  # up to 8 k blocks (8192 points at k = 16) one top-k is faster (measured)
         neg, idx = jax.lax.top_k(-d2, k)
         return idx.astype(jnp.int32), jnp.isfinite(neg)
     if blocks * KNN_BLOCK != p:
