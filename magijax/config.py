@@ -89,6 +89,8 @@ class ExploreConfig:
     fog: float = _f(0.15, "opacity in [0, 0.5] of proxies with no carving evidence (authors: 0)")
     fade_seen_through: bool = _f(True, "novelty *= 1 - visibility after each real view (authors: off)")
     mark_sensor_depth: bool = _f(True, "also mark Gaussians against the sensor's depth (authors: off)")
+    keep_hidden: bool = _f(False, "a real view takes no novelty from Gaussians behind the sensed surface "
+                                  "(authors: off)")
 
     def __post_init__(self):
         hints = typing.get_type_hints(ExploreConfig)

@@ -375,7 +375,8 @@ def _setup(scene: Scene, cfg: ExploreConfig, policy: str, seed: int, start: int 
     rules = imagine.ImagineConfig(backend=backend, online_lr=cfg.online_lr if cfg.occupancy == "learned" else 0.0,
                                   online_samples=cfg.online_samples, budget=cfg.occupancy_budget,
                                   trust_carving=cfg.trust_carving, fog=cfg.fog,
-                                  fade_seen_through=cfg.fade_seen_through, mark_sensor_depth=cfg.mark_sensor_depth)
+                                  fade_seen_through=cfg.fade_seen_through, mark_sensor_depth=cfg.mark_sensor_depth,
+                                  keep_hidden=cfg.keep_hidden)
     statics = _Statics(kind=decision_kind(policy), cam=cam_plan, rules=rules,
                        max_beams=nb if planning else 1, max_horizon=nh if planning else 1, mode=cfg.mode)
     neighbours = proxy_neighbours(proxies) if policy == "frontier" else np.zeros((len(proxies), 1), np.int32)
@@ -450,8 +451,9 @@ class _Record:
 
 
 def _run_group(setups: list[_Setup], steps: int, mesh, keep_frames: bool, bar,
-               max_sizes: tuple[int, int] | None = None) -> list[Episode]:
-    """Episodes of one group (equal `_Setup.group_key`) in lockstep; one device call per step."""
+               max_sizes: tuple[int, int] | None = None, probe=None) -> list[Episode]:
+    """Episodes of one group (equal `_Setup.group_key`) in lockstep; one device call per step.
+    ``probe(t, setups, agents, tasks)``: called after each step's device call (`explore_batch`)."""
     t_wall = time.perf_counter()
     b = len(setups)
     floor = (1, 1) if max_sizes is None or setups[0].statics.kind != "plan" else tuple(int(x) for x in max_sizes)
@@ -492,6 +494,8 @@ def _run_group(setups: list[_Setup], steps: int, mesh, keep_frames: bool, bar,
                             jnp.asarray(depth_p), jnp.asarray(bumped))
         action, gain, legal, move, c2w_next = (np.asarray(x) for x in out)
         dt = time.perf_counter() - t_dec
+        if probe is not None:
+            probe(t, setups, agents, tasks)
         if t == steps:
             for r in recs:
                 r.step_s[t] = time.perf_counter() - t0
@@ -556,7 +560,8 @@ def episode_config(spec: dict, preset: str = "cpu", rules: str | None = None,
 
 def explore_batch(specs: list[dict], steps: int = 100, preset: str = "cpu", *, rules: str | None = None,
                   config: ExploreConfig | None = None, devices=None, progress: bool = False,
-                  keep_frames: bool = False, max_sizes: tuple[int, int] | None = None) -> list[Episode]:
+                  keep_frames: bool = False, max_sizes: tuple[int, int] | None = None,
+                  probe=None) -> list[Episode]:
     """Run many episodes in lockstep and return their `Episode` s, in the order of ``specs``.
 
     Each spec is a dict: ``scene`` (a `Scene` or anything `load_scene` accepts; default castle_60m),
@@ -577,6 +582,10 @@ def explore_batch(specs: list[dict], steps: int = 100, preset: str = "cpu", *, r
     ``progress``: one bar per batch.  ``keep_frames``: keep the sensor's RGB + depth in ``ep.frames``.
     ``max_sizes``: (N_b, N_d) floors of the static search sizes of the beam-search batches, so that batches
     of a grid with smaller cells compile the same program (the run-time sizes are masked, bit-identically).
+    ``probe(t, setups, agents, tasks)``: a diagnostic called on the host after the device call of step t of
+    each batch (`experiments/imagination.py`), with the batch's set-up episodes and its padded `Agent` and
+    `Task` rows (row i is ``setups[i]``; ``agents`` holds the map and plan the decision of step t used, and
+    is donated to the next call: copy what you keep). It must not change the episodes.
     """
     if max_sizes is not None:
         if len(max_sizes) != 2 or min(int(x) for x in max_sizes) < 1:
@@ -614,7 +623,7 @@ def explore_batch(specs: list[dict], steps: int = 100, preset: str = "cpu", *, r
             names = sorted({setups[i].scene.name for i in idx})
             desc = f"{len(idx)} episodes" if len(idx) > 1 else f"{names[0]} {setups[idx[0]].policy}"
             bar = tqdm(total=steps + 1, desc=desc, unit="step")
-        eps = _run_group([setups[i] for i in idx], steps, mesh, keep_frames, bar, max_sizes)
+        eps = _run_group([setups[i] for i in idx], steps, mesh, keep_frames, bar, max_sizes, probe)
         if bar is not None:
             bar.close()
         for i, ep in zip(idx, eps):

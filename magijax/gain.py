@@ -91,11 +91,26 @@ def mark_observed(g, cam: Camera, c2w, depth, tolerance, *, near: float = NEAR) 
     """
     check_c2w(c2w, "mark_observed's c2w", batched=False)
     check_gaussians(g, "mark_observed's Gaussians")
-    depth = jnp.asarray(depth, jnp.float32)
-    row, col, z, inside = nearest_pixel(cam, c2w, g.means, near)
-    d = depth.reshape(-1)[row * cam.width + col]  # a flat gather (2D gathers are slower on a CPU)
+    d, z, inside = _depth_at(g, cam, c2w, depth, near)
     seen = inside & (d > 0) & (z <= d + jnp.asarray(tolerance, jnp.float32))
     return jnp.where(seen, 0.0, jnp.asarray(g.novelty, jnp.float32))
+
+
+def _depth_at(g, cam: Camera, c2w, depth, near: float):
+    """(depth at each Gaussian's nearest pixel, its z-depth, inside the view): `mark_observed`'s test."""
+    depth = jnp.asarray(depth, jnp.float32)
+    row, col, z, inside = nearest_pixel(cam, c2w, g.means, near)
+    return depth.reshape(-1)[row * cam.width + col], z, inside  # a flat gather (2D gathers are slower on a CPU)
+
+
+def hidden_from(g, cam: Camera, c2w, depth, tolerance, max_range, *, near: float = NEAR) -> jax.Array:
+    """``[N]`` bool: the Gaussians a depth sensor at ``c2w`` could not have seen, given its ``depth [H, W]``
+    (metres, 0 = no hit within ``max_range``): inside the view, at their nearest pixel deeper than the
+    sensed surface + ``tolerance``, or deeper than ``max_range`` where the pixel has no hit. Gaussians
+    outside the view are not hidden (the view says nothing of them)."""
+    d, z, inside = _depth_at(g, cam, c2w, depth, near)
+    limit = jnp.where(d > 0, d + jnp.asarray(tolerance, jnp.float32), jnp.asarray(max_range, jnp.float32))
+    return inside & (z > limit)
 
 
 def visibility(g, cam: Camera, c2w, *, mode: str = DEFAULT_MODE, near: float = NEAR) -> jax.Array:

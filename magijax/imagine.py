@@ -39,7 +39,7 @@ import optax
 from flax import struct
 
 from .camera import Camera
-from .gain import mark_observed, observe_view
+from .gain import hidden_from, mark_observed, observe_view
 from .gaussians import OCCUPIED, Gaussians, opacity_from_occupancy
 from .occupancy.backends import OccupancyBackend
 from .occupancy.mapping import MapState, carving_evidence, update_map
@@ -60,6 +60,8 @@ class ImagineConfig:
       fog: opacity in [0, 0.5] of the proxies with no carving evidence (0: none).
       fade_seen_through: `observe` multiplies novelty by ``1 - visibility`` of each real view.
       mark_sensor_depth: `observe` also marks against the sensor's depth, not only the rendered one.
+      keep_hidden: `observe` takes no novelty from the Gaussians the sensor could not have seen (behind the
+        sensed surface at their pixel, `gain.hidden_from`), whatever the rendered depth and visibility say.
     """
 
     backend: OccupancyBackend | None = None
@@ -70,6 +72,7 @@ class ImagineConfig:
     fog: float = 0.15
     fade_seen_through: bool = True
     mark_sensor_depth: bool = True
+    keep_hidden: bool = False
 
     def __post_init__(self):
         check_rules(self.fog, self.budget, self.online_lr, self.online_samples)
@@ -91,7 +94,7 @@ def check_rules(fog, budget, online_lr, online_samples) -> None:
 
 
 # The paper's own map and novelty rules (authors' code): what `ImagineConfig` turns off to match them.
-AUTHORS = dict(trust_carving=False, fog=0.0, fade_seen_through=False, mark_sensor_depth=False)
+AUTHORS = dict(trust_carving=False, fog=0.0, fade_seen_through=False, mark_sensor_depth=False, keep_hidden=False)
 
 
 @struct.dataclass
@@ -138,6 +141,8 @@ def observe(cfg: ImagineConfig, g: Gaussians, belief: Belief, cam: Camera, c2w, 
         nov = mark_observed(g.replace(novelty=nov), cam, c2w, depth, tolerance)
     if vis is not None:
         nov = nov * (1.0 - vis)
+    if cfg.keep_hidden:
+        nov = jnp.where(hidden_from(g, cam, c2w, depth, tolerance, max_range), g.novelty, nov)
     return g.replace(novelty=nov), belief.replace(map=m)
 
 

@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from magijax.camera import Camera, look_at, project, world_to_camera
-from magijax.gain import coverage_gain, gain_contribution, gain_weights, mark_observed, visibility
+from magijax.gain import coverage_gain, gain_contribution, gain_weights, hidden_from, mark_observed, visibility
 from magijax.gaussians import Gaussians
 from magijax import splat
 from magijax.gain import _gain_pixel_weights
@@ -89,6 +89,32 @@ def test_mark_observed_rule():
                 expect[i] = 0.0
     np.testing.assert_allclose(out, expect.astype(np.float32))
     assert (expect == 0).sum() > 20 and (expect > 0).sum() > 20  # both outcomes are exercised
+
+
+def test_hidden_from_rule():
+    """Hidden = inside the view and, at the nearest pixel, deeper than the sensed depth + tolerance, or
+    than the range where the pixel has no hit; against numpy, with every case exercised."""
+    rng = np.random.default_rng(3)
+    n = 500
+    c2w = look_at(jnp.array([0.0, -6.0, 1.0]), jnp.zeros(3))
+    means = rng.uniform([-6, -9, -4], [6, 14, 5], (n, 3))
+    g = Gaussians(means=jnp.asarray(means, jnp.float32), radii=jnp.full(n, 0.1), opacity=jnp.full(n, 0.5),
+                  novelty=jnp.ones(n))
+    depth = rng.uniform(2, 9, (24, 32)) * (rng.uniform(size=(24, 32)) > 0.3)
+    tol, rng_m = 0.5, 12.0
+    out = np.asarray(jax.jit(lambda g, d: hidden_from(g, CAM, c2w, d, tol, rng_m))(g, jnp.asarray(depth, jnp.float32)))
+    uv, z = project(CAM, world_to_camera(c2w, g.means))
+    uv, z = np.asarray(uv, np.float64), np.asarray(z, np.float64)
+    expect = np.zeros(n, bool)
+    kinds = set()
+    for i in range(n):
+        col, row = int(np.floor(uv[i, 0])), int(np.floor(uv[i, 1]))
+        if z[i] > NEAR and 0 <= col < 32 and 0 <= row < 24:
+            d = depth[row, col]
+            expect[i] = z[i] > (d + tol if d > 0 else rng_m)
+            kinds.add((d > 0, bool(expect[i])))
+    np.testing.assert_array_equal(out, expect)
+    assert kinds == {(True, True), (True, False), (False, True), (False, False)}
 
 
 def _brute_weights(means, radii, opacity, cam, c2w):

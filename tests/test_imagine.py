@@ -231,6 +231,26 @@ def test_observe_marks_against_the_rendered_and_sensor_depth_and_fades():
     assert int(bel_a.map.camera_count) == int(b.map.camera_count) + 1
 
 
+def test_keep_hidden_leaves_what_the_sensor_could_not_see_novel():
+    """With ``keep_hidden`` a real view takes novelty only from Gaussians the sensor could have seen: those
+    behind the sensed wall (float64 frustum + depth) keep theirs, although the imagined map is a thin fog whose
+    rendered depth and visibility reach past the wall; the others change as without the rule."""
+    _, _, state, belief, proxies = setup()
+    c, b = with_oracle(belief, np.full(300, 0.2), fog=0.15)  # nothing opaque: the render sees deep
+    g, _ = refresh(c, state.gaussians, b, KEY)
+    pose = c2w_from_angles(jnp.array([-6.0, 0.0, 5.0]), 0.0, 0.0)
+    depth = jnp.full((12, 16), 4.0)  # the sensor: a wall 4 m ahead over the whole view
+    args = (CAM, pose, depth, 0.5, 30.0)
+    plain, _ = imagine.observe(c, g, b, *args)
+    kept, _ = imagine.observe(dataclasses.replace(c, keep_hidden=True), g, b, *args)
+    z, _, _, inside = frustum_float64(proxies)
+    behind = inside & (z > 4.5 + 1e-3)
+    front = ~inside | (z < 4.5 - 1e-3)
+    assert behind.sum() > 20 and (np.asarray(plain.novelty)[behind] < 1).sum() > 10  # the flaw: hidden ones lose
+    np.testing.assert_array_equal(np.asarray(kept.novelty)[behind], np.asarray(g.novelty)[behind])
+    np.testing.assert_array_equal(np.asarray(kept.novelty)[front], np.asarray(plain.novelty)[front])
+
+
 def test_observe_renders_the_gaussians_once_per_real_view(monkeypatch):
     """Marking and fading share one render (`render`, or `render_contributions` when fading): counted while
     tracing, with the default and the authors' rules."""
