@@ -47,6 +47,7 @@ from magijax.camera import nearest_pixel
 from magijax.explore import explore_batch
 from magijax.gain import coverage_gain, hidden_from
 from magijax.grid import write_atomic
+from magijax.imagine import with_surface
 from magijax.scene import SPLITS, load_scene
 from magijax.sensor import backproject_each, capture_depth, segment_hits_mesh
 from magijax.splat import DEFAULT_MODE, render
@@ -110,7 +111,8 @@ class Probe:
             if key not in self.fns:
                 self.fns[key] = _candidates_fn(*key)
             g = a.gaussians
-            gains, ok, c2w, p0, ends = (np.asarray(x) for x in self.fns[key](task.space, a.pose, g, task.d_th))
+            drawn = with_surface(s.statics.rules, g, a.belief.map)  # what the search renders
+            gains, ok, c2w, p0, ends = (np.asarray(x) for x in self.fns[key](task.space, a.pose, drawn, task.d_th))
             tracker = s.tracker  # coverage after view t (the probe runs after the capture)
             todo = np.flatnonzero(~tracker.covered)
             added = np.zeros(len(gains))

@@ -89,8 +89,10 @@ class ExploreConfig:
     fog: float = _f(0.15, "opacity in [0, 0.5] of proxies with no carving evidence (authors: 0)")
     fade_seen_through: bool = _f(True, "novelty *= 1 - visibility after each real view (authors: off)")
     mark_sensor_depth: bool = _f(True, "also mark Gaussians against the sensor's depth (authors: off)")
-    keep_hidden: bool = _f(False, "a real view takes no novelty from Gaussians behind the sensed surface "
+    keep_hidden: bool = _f(True, "a real view takes no novelty from Gaussians behind the sensed surface "
                                   "(authors: off)")
+    surface_share: float = _f(0.25, "share of the surface buffer drawn as opaque Gaussians in every render "
+                                   "(authors: 0)")
 
     def __post_init__(self):
         hints = typing.get_type_hints(ExploreConfig)
@@ -117,6 +119,9 @@ class ExploreConfig:
         if self.replan_every > self.horizon:
             raise ValueError(f"replan_every (N_f = {self.replan_every}) must not exceed horizon "
                              f"(N_d = {self.horizon})")
+        if not 0.0 <= self.surface_share <= 1.0:
+            raise ValueError(f"surface_share must lie in [0, 1] (a share of the surface buffer), got "
+                             f"{self.surface_share}")
         if not (math.isfinite(self.wheel_forward) and self.wheel_forward > 0):
             raise ValueError(f"wheel_forward must be a finite number of metres > 0, got {self.wheel_forward}")
         for name in ("tolerance_radii", "safety_radii"):
@@ -139,8 +144,10 @@ PRESETS = {
     "tiny": ExploreConfig(plan_height=24, plan_width=40, sensor_height=24, sensor_width=40, n_proxies=2_000,
                           n_beams=3, horizon=3, surface_capacity=2048, points_per_view=128, n_samples=5_000),
 }
-# rule sets: the values of the rule fields (the default rules are ExploreConfig's own defaults)
-RULES = {"default": {k: getattr(ExploreConfig(), k) for k in AUTHORS}, "authors": dict(AUTHORS)}
+# rule sets: the values of the rule fields (the default rules are ExploreConfig's own defaults); the authors'
+# rules are `imagine.AUTHORS` as ExploreConfig fields (there the surface Gaussians are a share of the buffer)
+AUTHORS_RULES = {**{k: v for k, v in AUTHORS.items() if k != "surface_gaussians"}, "surface_share": 0.0}
+RULES = {"default": {k: getattr(ExploreConfig(), k) for k in AUTHORS_RULES}, "authors": AUTHORS_RULES}
 
 
 def field_names() -> tuple[str, ...]:
@@ -167,7 +174,7 @@ def resolve(preset: str = "cpu", rules: str | None = None, config: ExploreConfig
 
 def rules_name(config: ExploreConfig) -> str:
     """The rule set a config's rule fields are (``default``, ``authors``), or ``custom``."""
-    values = {k: getattr(config, k) for k in AUTHORS}
+    values = {k: getattr(config, k) for k in AUTHORS_RULES}
     return next((name for name, rule in RULES.items() if rule == values), "custom")
 
 
@@ -245,7 +252,7 @@ def settings_table() -> str:
     rows = ["| setting | flag | cpu (default) | paper | tiny | authors | meaning |", "|---|---|---|---|---|---|---|"]
     for f in dataclasses.fields(ExploreConfig):
         vals = [repr(getattr(PRESETS[p], f.name)) for p in ("cpu", "paper", "tiny")]
-        auth = repr(AUTHORS[f.name]) if f.name in AUTHORS else ""
+        auth = repr(AUTHORS_RULES[f.name]) if f.name in AUTHORS_RULES else ""
         flags = ", ".join([f"`--{f.name.replace('_', '-')}`", *(f"`{a}`" for a in f.metadata["aliases"])])
         rows.append(f"| `{f.name}` | {flags} | {' | '.join(vals)} | {auth} | {f.metadata['help']} |")
     return "\n".join(rows)

@@ -376,7 +376,8 @@ def _setup(scene: Scene, cfg: ExploreConfig, policy: str, seed: int, start: int 
                                   online_samples=cfg.online_samples, budget=cfg.occupancy_budget,
                                   trust_carving=cfg.trust_carving, fog=cfg.fog,
                                   fade_seen_through=cfg.fade_seen_through, mark_sensor_depth=cfg.mark_sensor_depth,
-                                  keep_hidden=cfg.keep_hidden)
+                                  keep_hidden=cfg.keep_hidden,
+                                  surface_gaussians=surface_gaussians(cfg))
     statics = _Statics(kind=decision_kind(policy), cam=cam_plan, rules=rules,
                        max_beams=nb if planning else 1, max_horizon=nh if planning else 1, mode=cfg.mode)
     neighbours = proxy_neighbours(proxies) if policy == "frontier" else np.zeros((len(proxies), 1), np.int32)
@@ -410,6 +411,12 @@ def _setup(scene: Scene, cfg: ExploreConfig, policy: str, seed: int, start: int 
     return _Setup(scene=scene, policy=policy, seed=seed, start=k_start, cfg=cfg, preset=preset,
                   checkpoint=checkpoint, statics=statics, task=task, agent=agent, cam_sensor=cam_sensor,
                   margin=0.5 * scene.ground_clearance, tracker=tracker)
+
+
+def surface_gaussians(cfg: ExploreConfig) -> int:
+    """The number of surface Gaussians of an episode (`imagine.with_surface`): ``surface_share`` of the
+    surface buffer's slots."""
+    return int(round(cfg.surface_share * cfg.surface_capacity))
 
 
 def _pad_queue(agent: Agent, t: int) -> Agent:

@@ -62,6 +62,9 @@ class ImagineConfig:
       mark_sensor_depth: `observe` also marks against the sensor's depth, not only the rendered one.
       keep_hidden: `observe` takes no novelty from the Gaussians the sensor could not have seen (behind the
         sensed surface at their pixel, `gain.hidden_from`), whatever the rendered depth and visibility say.
+      surface_gaussians: M > 0: every render of `observe` and of the beam search also draws M Gaussians at
+        points of the map's surface buffer (`with_surface`: opaque, novelty 0, the proxies' median radius),
+        so what the sensor has seen occludes what lies behind it (0: none).
     """
 
     backend: OccupancyBackend | None = None
@@ -73,9 +76,12 @@ class ImagineConfig:
     fade_seen_through: bool = True
     mark_sensor_depth: bool = True
     keep_hidden: bool = False
+    surface_gaussians: int = 0
 
     def __post_init__(self):
         check_rules(self.fog, self.budget, self.online_lr, self.online_samples)
+        if int(self.surface_gaussians) < 0:
+            raise ValueError(f"surface_gaussians must be >= 0, got {self.surface_gaussians}")
         if self.online_lr > 0 and getattr(self.backend, "name", None) != "learned":
             raise ValueError("online training (online_lr > 0) needs the learned occupancy backend")
 
@@ -94,7 +100,8 @@ def check_rules(fog, budget, online_lr, online_samples) -> None:
 
 
 # The paper's own map and novelty rules (authors' code): what `ImagineConfig` turns off to match them.
-AUTHORS = dict(trust_carving=False, fog=0.0, fade_seen_through=False, mark_sensor_depth=False, keep_hidden=False)
+AUTHORS = dict(trust_carving=False, fog=0.0, fade_seen_through=False, mark_sensor_depth=False, keep_hidden=False,
+               surface_gaussians=0)
 
 
 @struct.dataclass
@@ -132,11 +139,14 @@ def observe(cfg: ImagineConfig, g: Gaussians, belief: Belief, cam: Camera, c2w, 
     ``tolerance`` and ``max_range`` are metres. One render of the Gaussians."""
     mode = mode or DEFAULT_MODE
     m = update_map(belief.map, cam, c2w, depth, g.means, tolerance, max_range)
+    n = g.means.shape[0]
+    drawn = with_surface(cfg, g, m)  # this view's own surface occludes too
     if cfg.fade_seen_through:
-        rendered, vis = observe_view(g, cam, c2w, mode=mode)
+        rendered, vis = observe_view(drawn, cam, c2w, mode=mode)
+        vis = vis[:n]
     else:
-        rendered, vis = render(g, cam, c2w, mode=mode), None
-    nov = mark_observed(g, cam, c2w, rendered.depth, tolerance)
+        rendered, vis = render(drawn, cam, c2w, mode=mode), None
+    nov = mark_observed(drawn, cam, c2w, rendered.depth, tolerance)[:n]
     if cfg.mark_sensor_depth:
         nov = mark_observed(g.replace(novelty=nov), cam, c2w, depth, tolerance)
     if vis is not None:
@@ -144,6 +154,25 @@ def observe(cfg: ImagineConfig, g: Gaussians, belief: Belief, cam: Camera, c2w, 
     if cfg.keep_hidden:
         nov = jnp.where(hidden_from(g, cam, c2w, depth, tolerance, max_range), g.novelty, nov)
     return g.replace(novelty=nov), belief.replace(map=m)
+
+
+def with_surface(cfg: ImagineConfig, g: Gaussians, m: MapState) -> Gaussians:
+    """The Gaussians a render draws: ``g`` (the proxies' ``[N]``) followed by ``cfg.surface_gaussians`` = M
+    Gaussians at evenly strided slots of the map's surface buffer (a uniform sample of every surface point seen:
+    the buffer is a reservoir), opacity 1 (0 for unused slots), novelty 0, radius the proxies' median.
+    Their novelty stays 0, so they add no gain; they occlude what the sensor saw behind them and are obstacles
+    to the search. ``g`` itself when M = 0. Slice ``[:N]`` to get back to the proxies."""
+    k = int(cfg.surface_gaussians)
+    if k == 0:
+        return g
+    cap = m.points.shape[0]
+    slots = (jnp.arange(k) * cap) // k
+    used = slots < jnp.minimum(m.point_count, cap)
+    radius = jnp.median(g.radii)
+    extra = Gaussians(means=m.points[slots], radii=jnp.full((k,), radius, g.radii.dtype),
+                      opacity=jnp.where(used, 1.0, 0.0).astype(g.opacity.dtype),
+                      novelty=jnp.zeros((k,), g.novelty.dtype))
+    return jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), g, extra)
 
 
 def refresh(cfg: ImagineConfig, g: Gaussians, belief: Belief, key) -> tuple[Gaussians, Belief]:

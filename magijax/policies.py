@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .actions import NO_ACTION, legal_moves
-from .imagine import Belief, ImagineConfig, refresh
+from .imagine import Belief, ImagineConfig, refresh, with_surface
 from .occupancy.mapping import carving_evidence
 from .planner import PlannerConfig, PlanState
 from .planner import make_plan_step as make_search_step
@@ -47,8 +47,8 @@ def make_plan_step(config: PlannerConfig, imagine: ImagineConfig):
 
     def plan_step(state: PlanState, belief: Belief, key):
         g, belief = refresh(imagine, state.gaussians, belief, key)
-        state = state.replace(gaussians=g)
-        return state, belief, search(state)
+        plan = search(state.replace(gaussians=with_surface(imagine, g, belief.map)))
+        return state.replace(gaussians=g), belief, plan
 
     return plan_step
 

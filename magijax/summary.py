@@ -33,7 +33,8 @@ def compact(record: dict, **labels) -> dict:
     cfg = record.get("config", {})
     row["config"] = {k: cfg.get(k) for k in ("n_beams", "horizon", "replan_every", "n_proxies", "occupancy_budget",
                                              "occupancy", "fog", "trust_carving", "fade_seen_through",
-                                             "mark_sensor_depth", "keep_hidden", "agent", "wheel_forward")}
+                                             "mark_sensor_depth", "keep_hidden", "surface_share", "agent",
+                                             "wheel_forward")}
     row.update(labels)
     return row
 

@@ -6,9 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from magijax.config import (PRESETS, RULES, ExploreConfig, add_arguments, config_from, field_names, resolve,
+from magijax.config import (AUTHORS_RULES, PRESETS, RULES, ExploreConfig, add_arguments, config_from, field_names, resolve,
                             settings_table)
-from magijax.imagine import AUTHORS
 
 
 def parse(*argv):
@@ -19,14 +18,15 @@ def parse(*argv):
 
 def test_the_default_is_the_cpu_preset_and_authors_rules_apply_to_any_size():
     assert ExploreConfig() == PRESETS["cpu"] == resolve()
-    assert set(AUTHORS) <= set(field_names())
+    assert set(AUTHORS_RULES) <= set(field_names())
     for name, preset in PRESETS.items():
         authors = resolve(name, "authors")
-        assert {k: getattr(authors, k) for k in AUTHORS} == AUTHORS
+        assert {k: getattr(authors, k) for k in AUTHORS_RULES} == AUTHORS_RULES
         # only the rules change: the sizes stay the preset's
-        assert dataclasses.replace(authors, **{k: getattr(preset, k) for k in AUTHORS}) == preset
-    assert AUTHORS == dict(trust_carving=False, fog=0.0, fade_seen_through=False, mark_sensor_depth=False)
-    assert RULES["default"] == {k: getattr(ExploreConfig(), k) for k in AUTHORS}
+        assert dataclasses.replace(authors, **{k: getattr(preset, k) for k in AUTHORS_RULES}) == preset
+    assert AUTHORS_RULES == dict(trust_carving=False, fog=0.0, fade_seen_through=False, mark_sensor_depth=False,
+                                 keep_hidden=False, surface_share=0.0)
+    assert RULES["default"] == {k: getattr(ExploreConfig(), k) for k in AUTHORS_RULES}
     # a rule set is a set of values: the default rules undo the authors' ones
     assert resolve(config=resolve("tiny", "authors"), rules="default") == PRESETS["tiny"]
 
@@ -35,7 +35,7 @@ OTHER = dict(plan_height=30, plan_width=50, sensor_height=31, sensor_width=51, f
              surface_capacity=4096, points_per_view=64, n_samples=6000, n_beams=4, horizon=5, replan_every=2,
              safety_radii=1.5, agent="wheeled", wheel_forward=0.25, mode="exact", occupancy="oracle", tolerance_radii=3.0, online_lr=0.001,
              online_samples=256, occupancy_budget=None, trust_carving=False, fog=0.3, fade_seen_through=False,
-             mark_sensor_depth=False)
+             mark_sensor_depth=False, keep_hidden=not PRESETS["tiny"].keep_hidden, surface_share=0.5)
 
 
 def test_every_field_is_a_flag_and_values_round_trip():

@@ -231,24 +231,43 @@ def test_observe_marks_against_the_rendered_and_sensor_depth_and_fades():
     assert int(bel_a.map.camera_count) == int(b.map.camera_count) + 1
 
 
-def test_keep_hidden_leaves_what_the_sensor_could_not_see_novel():
-    """With ``keep_hidden`` a real view takes novelty only from Gaussians the sensor could have seen: those
-    behind the sensed wall (float64 frustum + depth) keep theirs, although the imagined map is a thin fog whose
-    rendered depth and visibility reach past the wall; the others change as without the rule."""
+def test_keep_hidden_and_surface_gaussians_spare_what_the_sensor_could_not_see():
+    """A thin fog (nothing opaque) and a sensor that sees a wall 4 m ahead over the whole view; proxies behind
+    the wall from a float64 frustum. Without either rule the view takes their novelty (the rendered depth and
+    visibility reach past the wall). ``keep_hidden`` leaves exactly those novel and the others as without it.
+    `with_surface` is M Gaussians at evenly strided buffer slots (opaque where the slot is used, novelty 0, the
+    proxies' median radius) after the N proxies; drawn in `observe`, they stand where the sensor saw the wall,
+    so the proxies behind it keep most of their novelty."""
     _, _, state, belief, proxies = setup()
-    c, b = with_oracle(belief, np.full(300, 0.2), fog=0.15)  # nothing opaque: the render sees deep
+    c, b = with_oracle(belief, np.full(300, 0.2), fog=0.15)
     g, _ = refresh(c, state.gaussians, b, KEY)
     pose = c2w_from_angles(jnp.array([-6.0, 0.0, 5.0]), 0.0, 0.0)
-    depth = jnp.full((12, 16), 4.0)  # the sensor: a wall 4 m ahead over the whole view
+    depth = jnp.full((12, 16), 4.0)
     args = (CAM, pose, depth, 0.5, 30.0)
-    plain, _ = imagine.observe(c, g, b, *args)
-    kept, _ = imagine.observe(dataclasses.replace(c, keep_hidden=True), g, b, *args)
     z, _, _, inside = frustum_float64(proxies)
     behind = inside & (z > 4.5 + 1e-3)
     front = ~inside | (z < 4.5 - 1e-3)
-    assert behind.sum() > 20 and (np.asarray(plain.novelty)[behind] < 1).sum() > 10  # the flaw: hidden ones lose
+    plain, _ = imagine.observe(c, g, b, *args)
+    assert behind.sum() > 20 and float(np.asarray(plain.novelty)[behind].mean()) < 0.5  # the flaw
+    kept, _ = imagine.observe(dataclasses.replace(c, keep_hidden=True), g, b, *args)
     np.testing.assert_array_equal(np.asarray(kept.novelty)[behind], np.asarray(g.novelty)[behind])
     np.testing.assert_array_equal(np.asarray(kept.novelty)[front], np.asarray(plain.novelty)[front])
+
+    m = update_map(b.map, *args[:3], g.means, 0.5, 30.0)
+    cs = dataclasses.replace(c, surface_gaussians=100)
+    drawn = imagine.with_surface(cs, g, m)
+    assert imagine.with_surface(c, g, m) is g
+    cap, used = m.points.shape[0], int(min(int(m.point_count), m.points.shape[0]))
+    slots = np.arange(100) * cap // 100
+    np.testing.assert_array_equal(drawn.means[:300], g.means)
+    np.testing.assert_array_equal(drawn.means[300:], np.asarray(m.points)[slots])
+    np.testing.assert_array_equal(drawn.opacity[300:], (slots < used).astype(np.float32))
+    assert 0 < (slots < used).sum() < 100  # both used and unused slots are exercised
+    np.testing.assert_array_equal(drawn.novelty[300:], 0.0)
+    np.testing.assert_allclose(drawn.radii[300:], np.median(np.asarray(g.radii)))
+    walled, _ = imagine.observe(cs, g, b, *args)
+    assert walled.novelty.shape == (300,)
+    assert float(np.asarray(walled.novelty)[behind].mean()) > 0.9
 
 
 def test_observe_renders_the_gaussians_once_per_real_view(monkeypatch):
@@ -282,11 +301,12 @@ def test_explore_hands_every_rule_of_the_config_to_the_imagined_map():
     from magijax.scene import load_scene
 
     cfg = resolve("tiny", occupancy="carving", occupancy_budget=77, trust_carving=False, fog=0.3,
-                  fade_seen_through=False, mark_sensor_depth=False, online_samples=33)
+                  fade_seen_through=False, mark_sensor_depth=False, online_samples=33, keep_hidden=True,
+                  surface_share=0.125)
     rules = _setup(load_scene("castle_60m"), cfg, "magician", 0).statics.rules
     assert (rules.budget, rules.trust_carving, rules.fog, rules.fade_seen_through, rules.mark_sensor_depth,
-            rules.online_samples, rules.online_lr, rules.backend.name) == (77, False, 0.3, False, False, 33, 0.0,
-                                                                            "carving")
+            rules.online_samples, rules.online_lr, rules.backend.name, rules.keep_hidden,
+            rules.surface_gaussians) == (77, False, 0.3, False, False, 33, 0.0, "carving", True, 256)
     # the learned backend's episode records which weights it ran (metrics.json "checkpoint")
     import json
 
