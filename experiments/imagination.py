@@ -25,7 +25,9 @@ below 0.9. The probe only reads the episodes: they are the benchmark's episodes 
 settings; bit-identical trajectories).
 
 Writes one JSON per episode under ``--out`` (an interrupted run resumes: finished episodes are kept), then
-``summary.json``, ``summary.md`` and the figure ``--figure`` (default docs/imagination.png).
+``summary.json``, ``summary.md`` and the figure ``--figure`` (default docs/imagination.png); with ``--results``
+also that file and the table in docs/imagine.md between ``<!-- BEGIN/END <results name> -->``. ``--compare
+RESULTS.json:POLICY`` adds the paired differences against the same episodes of a benchmark result file.
 """
 
 from __future__ import annotations
@@ -33,7 +35,6 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
-import sys
 import time
 from pathlib import Path
 
@@ -51,7 +52,7 @@ from magijax.imagine import with_surface
 from magijax.scene import SPLITS, load_scene
 from magijax.sensor import backproject_each, capture_depth, segment_hits_mesh
 from magijax.splat import DEFAULT_MODE, render
-from magijax.summary import machine
+from magijax.summary import load_results, machine, update_page
 from magijax.version import code_version
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -212,12 +213,44 @@ def table(summary: dict) -> str:
                      f"{'-' if e['first_stall'] is None else e['first_stall']} | {e['rho_moves']:.2f} | "
                      f"{e['rho_candidates_median']:.2f} | {e['consumed_hidden']:.2f} | {shares} | {opq} | {nov} |")
     eps = summary["episodes"]
+    eps_auc = np.mean([e["auc"] for e in summary["episodes"]]) if summary["episodes"] else float("nan")
+    eps_fin = np.mean([e["final"] for e in summary["episodes"]]) if summary["episodes"] else float("nan")
+    if summary.get("compare"):
+        lines += ["", f"These episodes: AUC {eps_auc:.3f}, final coverage {eps_fin:.3f}. Paired against the same "
+                  "scenes and starts (this run - that one):", "",
+                  "| against | pairs | their AUC / final | AUC (pp) | final coverage (pp) | this run higher AUC |",
+                  "|---|---|---|---|---|---|"]
+        for c in summary["compare"]:
+            lines.append(f"| {c['against']} | {c['pairs']} | {c['theirs_auc']:.3f} / {c['theirs_final']:.3f} | "
+                         f"{c['auc_pp']:+.1f} ± {c['auc_sd']:.1f} | {c['final_pp']:+.1f} ± {c['final_sd']:.1f} | "
+                         f"{c['higher_auc']} of {c['pairs']} |")
     lines += ["", f"Episodes with a stall: {sum(e['stall_steps'] > 0 for e in eps)} of {len(eps)}; stall steps "
               f"per episode {np.mean([e['stall_steps'] for e in eps]):.1f}; rho over moves "
               f"{np.nanmean([e['rho_moves'] for e in eps]):.2f}, over candidates (median of steps, mean of "
               f"episodes) {np.nanmean([e['rho_candidates_median'] for e in eps]):.2f}. The last columns are "
               f"at the last diagnosed step."]
     return "\n".join(lines)
+
+
+def comparisons(summary: dict, specs: list[str]) -> list[dict]:
+    """Paired differences (pp) of the probed episodes against the same (scene, start) episodes of benchmark
+    result files: each spec is ``FILE:POLICY`` (`experiments/benchmark.py`'s ``--results``)."""
+    out = []
+    for spec in specs:
+        path, _, policy = spec.rpartition(":")
+        rows, _ = load_results(path)
+        by = {(r["scene"], r["start"]): r for r in rows if r["policy"] == policy}
+        pairs = [(e, by[(e["scene"], e["start"])]) for e in summary["episodes"] if (e["scene"], e["start"]) in by]
+        if not pairs:
+            raise ValueError(f"{spec}: no {policy} episode of the probed scenes and starts")
+        d_auc = [100 * (e["auc"] - r["auc"]) for e, r in pairs]
+        d_fin = [100 * (e["final"] - r["final_coverage"]) for e, r in pairs]
+        out.append(dict(against=spec, pairs=len(pairs), auc_pp=float(np.mean(d_auc)), auc_sd=float(np.std(d_auc, ddof=1)) if len(pairs) > 1 else 0.0,
+                        final_pp=float(np.mean(d_fin)), final_sd=float(np.std(d_fin, ddof=1)) if len(pairs) > 1 else 0.0,
+                        higher_auc=int(sum(x > 0 for x in d_auc)),
+                        theirs_auc=float(np.mean([r["auc"] for _, r in pairs])),
+                        theirs_final=float(np.mean([r["final_coverage"] for _, r in pairs]))))
+    return out
 
 
 def figure(records: list[dict], ceilings: dict, path: Path) -> None:
@@ -269,6 +302,9 @@ def main():
     ap.add_argument("--out", default="runs/imagination")
     ap.add_argument("--figure", default=str(ROOT / "docs" / "imagination.png"))
     ap.add_argument("--summary-only", action="store_true")
+    ap.add_argument("--compare", action="append", default=[], metavar="RESULTS.json:POLICY",
+                    help="paired differences against the same episodes of a benchmark result file (repeatable)")
+    ap.add_argument("--results", default=None, help="also write the summary here (e.g. docs/results/...)")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -304,15 +340,26 @@ def main():
                            gains=ep.gains.tolist(), actions=ep.actions.tolist(), refusals=ep.refusals, rows=rows, diagnoses=diag)
                 write_atomic(path_of[(n, k)], json.dumps(rec) + "\n")
     records = [json.loads(path_of[nk].read_text()) for nk in todo if path_of[nk].is_file()]
+    if args.summary_only and records:
+        meta = records[0]["meta"]  # what the episodes ran with
     cpath = Path(args.ceiling)
     ceilings = ({k: v["ceiling"] for k, v in json.loads(cpath.read_text())["scenes"].items()}
                 if cpath.is_file() else {})
-    summary = dict(command="python experiments/imagination.py " + shlex.join(sys.argv[1:]), machine=machine(),
+    # the command that runs these episodes (also in --summary-only mode, which only reads them)
+    run = ["--scenes", ",".join(names), "--starts", args.starts] + ([] if meta["steps"] == 100 else ["--steps", str(meta["steps"])])
+    run += [] if meta["policy"] == "magician" else ["--policy", meta["policy"]]
+    run += [x for k, v in meta["fields"].items() for x in ("--set", f"{k}={json.dumps(v)}")]
+    summary = dict(command="python experiments/imagination.py " + shlex.join(run), machine=machine(),
                    date=time.strftime("%Y-%m-%d"), **meta,
                    episodes=[episode_summary(r, ceilings.get(r["scene"])) for r in records])
+    summary["compare"] = comparisons(summary, args.compare)
     write_atomic(out / "summary.json", json.dumps(summary, indent=1) + "\n")
+    if args.results:
+        write_atomic(Path(args.results), json.dumps(summary, indent=1) + "\n")
     text = table(summary)
     (out / "summary.md").write_text(text + "\n")
+    if args.results:  # docs/imagine.md quotes the table between <!-- BEGIN/END <results name> -->
+        update_page(ROOT / "docs" / "imagine.md", Path(args.results).stem, text)
     if records and args.figure:
         figure(records, ceilings, Path(args.figure))
     print(text)

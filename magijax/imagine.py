@@ -9,7 +9,10 @@ Two pure functions, both inside the episode's compiled programs:
   authors' rule, so an imagined gain is consumed once collected), and with ``mark_sensor_depth`` also
   against the sensor's depth. With ``fade_seen_through`` every Gaussian's novelty is also multiplied by
   ``1 - visibility`` of the view (`gain.observe_view`, from the same single render): what the view looked
-  through fades.
+  through fades. With ``keep_hidden`` the Gaussians the sensor could not have seen (behind the sensed
+  surface, `gain.hidden_from`) keep their novelty whatever the render says. With ``surface_gaussians = M``
+  the render also draws M opaque, never-novel Gaussians at seen surface points (`with_surface`), as does
+  every render of the beam search.
 - `refresh`: the map becomes opacities. (a) With online training, one optimizer step of the learned model
   on the map's carving labels. (b) The occupancy backend is queried and ``opacity = occupancy`` where it
   exceeds `gaussians.OCCUPIED` (0.5), else 0 (`gaussians.opacity_from_occupancy`). Proxies never inside a
