@@ -234,11 +234,17 @@ def table(summary: dict) -> str:
 
 def comparisons(summary: dict, specs: list[str]) -> list[dict]:
     """Paired differences (pp) of the probed episodes against the same (scene, start) episodes of benchmark
-    result files: each spec is ``FILE:POLICY`` (`experiments/benchmark.py`'s ``--results``)."""
+    result files (`experiments/benchmark.py`'s ``--results``) or of this script's ``--results``: each spec is
+    ``FILE:POLICY``."""
     out = []
     for spec in specs:
         path, _, policy = spec.rpartition(":")
-        rows, _ = load_results(path)
+        data = json.loads(Path(path).read_text())
+        if "stall_steps" in (data.get("episodes") or [{}])[0]:  # a summary of this script
+            rows = [dict(scene=e["scene"], start=e["start"], auc=e["auc"], final_coverage=e["final"],
+                         policy=data["policy"]) for e in data["episodes"]]
+        else:
+            rows, _ = load_results(path)
         by = {(r["scene"], r["start"]): r for r in rows if r["policy"] == policy}
         pairs = [(e, by[(e["scene"], e["start"])]) for e in summary["episodes"] if (e["scene"], e["start"]) in by]
         if not pairs:
@@ -348,7 +354,7 @@ def main():
     # the command that runs these episodes (also in --summary-only mode, which only reads them)
     run = ["--scenes", ",".join(names), "--starts", args.starts] + ([] if meta["steps"] == 100 else ["--steps", str(meta["steps"])])
     run += [] if meta["policy"] == "magician" else ["--policy", meta["policy"]]
-    run += [x for k, v in meta["fields"].items() for x in ("--set", f"{k}={json.dumps(v)}")]
+    run += [x for k, v in meta["fields"].items() for x in ("--set", f"{k}={v if isinstance(v, str) else json.dumps(v)}")]
     summary = dict(command="python experiments/imagination.py " + shlex.join(run), machine=machine(),
                    date=time.strftime("%Y-%m-%d"), **meta,
                    episodes=[episode_summary(r, ceilings.get(r["scene"])) for r in records])
