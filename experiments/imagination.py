@@ -2,6 +2,7 @@
 
     python experiments/imagination.py                          # magician, the dev split, starts 0-2, 100 steps
     python experiments/imagination.py --scenes castle_60m --starts 0 --steps 60 --out runs/imagination_quick
+    python experiments/imagination.py --keep-hidden false --surface-share 0   # any ExploreConfig flag
     python experiments/imagination.py --summary-only --out runs/imagination   # table + figure of a finished run
 
 For every step of every episode, after the planning step's device call (`explore_batch`'s ``probe``), with
@@ -45,6 +46,7 @@ from scipy.spatial import cKDTree
 from scipy.stats import spearmanr
 
 from magijax.camera import nearest_pixel
+from magijax.config import add_arguments, overrides_from
 from magijax.explore import explore_batch
 from magijax.gain import coverage_gain, hidden_from
 from magijax.grid import write_atomic
@@ -195,6 +197,11 @@ def episode_summary(rec: dict, ceiling: float | None) -> dict:
                 ceiling=ceiling, refusals=rec["refusals"], consumed_hidden=hidden, uncovered_last=last)
 
 
+def _flag_value(v) -> str:
+    """A setting's value as its command-line flag takes it."""
+    return "none" if v is None else str(v).lower() if isinstance(v, bool) else str(v)
+
+
 def table(summary: dict) -> str:
     lines = [f"Command: `{summary['command']}`; code {summary['code']}; machine: {summary['machine']}; "
              f"date {summary['date']}.", "",
@@ -298,9 +305,6 @@ def main():
     ap.add_argument("--starts", default="0,1,2")
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--policy", default="magician", choices=("magician", "greedy"))
-    ap.add_argument("--preset", default="cpu")
-    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                    help="an ExploreConfig field for every episode (JSON value), e.g. --set fog=0.0")
     ap.add_argument("--batch", type=int, default=6, help="episodes per lockstep batch")
     ap.add_argument("--diagnose-every", type=int, default=10)
     ap.add_argument("--scenes-dir", default=str(ROOT.parent / "shared" / "scenes"))
@@ -311,21 +315,18 @@ def main():
     ap.add_argument("--compare", action="append", default=[], metavar="RESULTS.json:POLICY",
                     help="paired differences against the same episodes of a benchmark result file (repeatable)")
     ap.add_argument("--results", default=None, help="also write the summary here (e.g. docs/results/...)")
+    add_arguments(ap)  # --preset, --rules and one flag per ExploreConfig field, as benchmark.py
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    fields = {}
-    for kv in args.set:
-        k, _, v = kv.partition("=")
-        try:
-            fields[k] = json.loads(v)
-        except json.JSONDecodeError:
-            fields[k] = v
+    fields = overrides_from(args)
     names = args.scenes.split(",") if args.scenes else list(SPLITS[args.split])
     starts = [int(x) for x in args.starts.split(",")]
     todo = [(n, k) for n in names for k in starts]
     path_of = {(n, k): out / f"{n}_{args.policy}_start{k}.json" for n, k in todo}
     meta = dict(policy=args.policy, preset=args.preset, steps=args.steps, fields=fields, code=code_version())
+    if args.rules != "default":
+        meta["rules"] = args.rules
     if not args.summary_only:
         left = []
         for nk in todo:
@@ -339,7 +340,7 @@ def main():
             specs = [dict(scene=scenes[n], policy=args.policy, seed=k, start=k, **fields) for n, k in chunk]
             probe = Probe(len(chunk), args.diagnose_every)
             t0 = time.perf_counter()
-            eps = explore_batch(specs, args.steps, args.preset, progress=True, probe=probe)
+            eps = explore_batch(specs, args.steps, args.preset, rules=args.rules, progress=True, probe=probe)
             print(f"{len(chunk)} episodes in {time.perf_counter() - t0:.0f} s", flush=True)
             for (n, k), ep, rows, diag in zip(chunk, eps, probe.rows, probe.diagnoses):
                 rec = dict(meta=meta, scene=n, start=k, auc=ep.auc, coverage=ep.coverage.tolist(),
@@ -354,7 +355,9 @@ def main():
     # the command that runs these episodes (also in --summary-only mode, which only reads them)
     run = ["--scenes", ",".join(names), "--starts", args.starts] + ([] if meta["steps"] == 100 else ["--steps", str(meta["steps"])])
     run += [] if meta["policy"] == "magician" else ["--policy", meta["policy"]]
-    run += [x for k, v in meta["fields"].items() for x in ("--set", f"{k}={v if isinstance(v, str) else json.dumps(v)}")]
+    run += [] if meta["preset"] == "cpu" else ["--preset", meta["preset"]]
+    run += ["--rules", meta["rules"]] if "rules" in meta else []
+    run += [x for k, v in meta["fields"].items() for x in (f"--{k.replace('_', '-')}", _flag_value(v))]
     summary = dict(command="python experiments/imagination.py " + shlex.join(run), machine=machine(),
                    date=time.strftime("%Y-%m-%d"), **meta,
                    episodes=[episode_summary(r, ceilings.get(r["scene"])) for r in records])
