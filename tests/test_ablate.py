@@ -215,3 +215,30 @@ def test_benchmarks_page_shows_the_tables_of_the_committed_result_files():
         assert not missing, f"{f.name}: regenerate docs/benchmarks.md's tables ({missing[:2]})"
     ceiling = _script("ceiling").table(json.loads((results / "ceiling.json").read_text()))
     assert all(ln in page for ln in ceiling.splitlines() if ln.startswith("| "))
+
+
+def test_imagination_probe_reads_episodes_without_changing_them():
+    """`experiments/imagination.py`'s probe on a tiny episode: the episode is the one `explore` gives without
+    a probe (coverage, actions, gains); the imagined gain the probe renders for the executed move is the gain
+    the search planned for it; a candidate's added coverage is a share in [0, 1]; the novelty taken while
+    hidden or outside the view is part of all the novelty taken; the uncovered samples' states add up to 1."""
+    probe_mod = _script("imagination")
+    spec = dict(scene="castle_60m", policy="magician", seed=0, start=0)
+    plain = explore_batch([spec], 4, "tiny")[0]
+    probe = probe_mod.Probe(1, diagnose_every=2)
+    seen = explore_batch([spec], 4, "tiny", probe=probe)[0]
+    np.testing.assert_array_equal(seen.coverage, plain.coverage)
+    np.testing.assert_array_equal(seen.actions, plain.actions)
+    np.testing.assert_array_equal(seen.gains, plain.gains)
+    rows = probe.rows[0]
+    assert [r["t"] for r in rows] == list(range(5))
+    for t, r in enumerate(rows[:-1]):
+        a = int(seen.actions[t])
+        np.testing.assert_allclose(r["imag_gain"][a], seen.gains[t], rtol=1e-5, atol=1e-3)
+        added = np.array(r["real_added"])
+        assert np.all((added >= 0) & (added <= 1))
+        assert np.isclose(r["coverage"], seen.coverage[t])
+        assert r["lost_hidden"] + r["lost_outside"] <= r["lost"] + 1e-3
+    assert [d["t"] for d in probe.diagnoses[0]] == [0, 2, 4]
+    d = probe.diagnoses[0][-1]
+    assert np.isclose(sum(d[k] for k in probe_mod.STATES), 1.0)
