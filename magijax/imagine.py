@@ -149,7 +149,7 @@ def observe(cfg: ImagineConfig, g: Gaussians, belief: Belief, cam: Camera, c2w, 
         vis = vis[:n]
     else:
         rendered, vis = render(drawn, cam, c2w, mode=mode), None
-    nov = mark_observed(drawn, cam, c2w, rendered.depth, tolerance)[:n]
+    nov = mark_observed(g, cam, c2w, rendered.depth, tolerance)  # per Gaussian: the proxies' rows of `drawn`'s
     if cfg.mark_sensor_depth:
         nov = mark_observed(g.replace(novelty=nov), cam, c2w, depth, tolerance)
     if vis is not None:
