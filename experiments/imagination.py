@@ -54,7 +54,7 @@ from magijax.imagine import with_surface
 from magijax.scene import SPLITS, load_scene
 from magijax.sensor import backproject_each, capture_depth, segment_hits_mesh
 from magijax.splat import DEFAULT_MODE, render
-from magijax.summary import load_results, machine, update_page
+from magijax.summary import load_results, machine, paired, select, update_page
 from magijax.version import code_version
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -240,29 +240,32 @@ def table(summary: dict) -> str:
 
 
 def comparisons(summary: dict, specs: list[str]) -> list[dict]:
-    """Paired differences (pp) of the probed episodes against the same (scene, start) episodes of benchmark
-    result files (`experiments/benchmark.py`'s ``--results``) or of this script's ``--results``: each spec is
-    ``FILE:POLICY``."""
+    """Paired differences (pp, `summary.paired`) of the probed episodes against the same (scene, start, seed)
+    episodes of benchmark result files (`experiments/benchmark.py`'s ``--results``) or of this script's
+    ``--results``: each spec is ``FILE:POLICY``. The probe runs seed = start, as the benchmark does."""
+    def as_rows(episodes, policy):
+        return [dict(scene=e["scene"], start=e["start"], seed=e.get("seed", e["start"]), auc=e["auc"],
+                     final_coverage=e["final"], policy=policy) for e in episodes]
+
+    ours = as_rows(summary["episodes"], summary["policy"])
     out = []
     for spec in specs:
         path, _, policy = spec.rpartition(":")
         data = json.loads(Path(path).read_text())
         if "stall_steps" in (data.get("episodes") or [{}])[0]:  # a summary of this script
-            rows = [dict(scene=e["scene"], start=e["start"], auc=e["auc"], final_coverage=e["final"],
-                         policy=data["policy"]) for e in data["episodes"]]
+            rows = as_rows(data["episodes"], data["policy"])
         else:
             rows, _ = load_results(path)
-        by = {(r["scene"], r["start"]): r for r in rows if r["policy"] == policy}
-        pairs = [(e, by[(e["scene"], e["start"])]) for e in summary["episodes"] if (e["scene"], e["start"]) in by]
-        if not pairs:
+        theirs = select(rows, policy=policy)
+        auc, fin = paired(ours, theirs, "auc"), paired(ours, theirs, "final_coverage")
+        if not auc["n"]:
             raise ValueError(f"{spec}: no {policy} episode of the probed scenes and starts")
-        d_auc = [100 * (e["auc"] - r["auc"]) for e, r in pairs]
-        d_fin = [100 * (e["final"] - r["final_coverage"]) for e, r in pairs]
-        out.append(dict(against=spec, pairs=len(pairs), auc_pp=float(np.mean(d_auc)), auc_sd=float(np.std(d_auc, ddof=1)) if len(pairs) > 1 else 0.0,
-                        final_pp=float(np.mean(d_fin)), final_sd=float(np.std(d_fin, ddof=1)) if len(pairs) > 1 else 0.0,
-                        higher_auc=int(sum(x > 0 for x in d_auc)),
-                        theirs_auc=float(np.mean([r["auc"] for _, r in pairs])),
-                        theirs_final=float(np.mean([r["final_coverage"] for _, r in pairs]))))
+        keys = {(r["scene"], r["start"], r["seed"]) for r in ours}
+        matched = [r for r in theirs if (r["scene"], r["start"], r["seed"]) in keys]
+        out.append(dict(against=spec, pairs=auc["n"], auc_pp=100 * auc["mean"], auc_sd=100 * auc["std"],
+                        final_pp=100 * fin["mean"], final_sd=100 * fin["std"], higher_auc=auc["wins"],
+                        theirs_auc=float(np.mean([r["auc"] for r in matched])),
+                        theirs_final=float(np.mean([r["final_coverage"] for r in matched]))))
     return out
 
 
