@@ -51,10 +51,12 @@ from magijax.explore import explore_batch
 from magijax.gain import coverage_gain, hidden_from
 from magijax.grid import write_atomic
 from magijax.imagine import with_surface
+from magijax.occupancy.mapping import carving_probability
 from magijax.scene import SPLITS, load_scene
 from magijax.sensor import backproject_each, capture_depth, segment_hits_mesh
 from magijax.splat import DEFAULT_MODE, render
 from magijax.summary import load_results, machine, paired, select, update_page
+from magijax.truth import mesh_occupancy
 from magijax.version import code_version
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -141,7 +143,7 @@ class Probe:
                 imag_mass=float(np.sum(op * nov)), novel_opaque=int(np.count_nonzero((op > 0) & (nov > 0.5))),
                 **lost))
             if t % self.diagnose_every == 0 and len(todo):
-                self.diagnoses[i].append(dict(t=int(t), **self._uncovered(s, a, todo)))
+                self.diagnoses[i].append(dict(t=int(t), **self._uncovered(s, a, todo), accuracy=self._accuracy(s, a)))
 
     def _consumed(self, s, a, task, nov, prev) -> dict:
         """The novelty view t took (``prev - nov``: `imagine.observe`'s marks and fade), split by what the
@@ -158,6 +160,37 @@ class Probe:
         drop = np.maximum(prev - nov, 0.0)
         return dict(lost=float(drop.sum()), lost_hidden=float(drop[hidden].sum()),
                     lost_outside=float(drop[~inside].sum()))
+
+    def _accuracy(self, s, a) -> dict:
+        """Occupancy of every proxy against the truth (`truth.mesh_occupancy`, the oracle's answers), per
+        proxy class (`STATES`): sums from which `pooled_accuracy` forms BCE, precision and recall. "learned":
+        the agent's own model (its online-trained weights) queried for every proxy, never-seen ones too;
+        "carving": `carving_probability` (0 / 1 / 0.5)."""
+        means = np.asarray(a.gaussians.means)
+        if ("truth", id(s)) not in self.trees:
+            self.trees[("truth", id(s))] = mesh_occupancy(s.scene)(means.astype(np.float64))
+        truth = np.asarray(self.trees[("truth", id(s))], bool)
+        m = a.belief.map
+        seen, n_free, n_surf = (np.asarray(x) for x in (m.seen_at, m.n_free, m.n_surface))
+        state = np.where(seen == 0, 0, np.where(n_surf > 0, 3, np.where(n_free > 0, 2, 1)))
+        answers = {"carving": np.asarray(carving_probability(m.n_free, m.n_surface))}
+        backend = s.statics.rules.backend
+        if backend is not None and backend.name == "learned":
+            if backend not in self.fns:
+                self.fns[backend] = jax.jit(backend.query)
+            answers["learned"] = np.asarray(self.fns[backend](a.belief.params, m, means))
+        out = {}
+        for k, name in enumerate(STATES):
+            sel = state == k
+            y = truth[sel]
+            row = {"n": int(sel.sum()), "occupied": int(y.sum())}
+            for src, p in answers.items():
+                q = np.clip(p[sel].astype(np.float64), 1e-4, 1 - 1e-4)
+                row[src] = {"bce_sum": float(-(y * np.log(q) + (~y) * np.log1p(-q)).sum()),
+                            "tp": int((y & (q > 0.5)).sum()), "fp": int((~y & (q > 0.5)).sum()),
+                            "fn": int((y & (q <= 0.5)).sum())}
+            out[name] = row
+        return out
 
     def _uncovered(self, s, a, todo) -> dict:
         """Shares of the uncovered coverage samples by the state of their nearest proxy."""
@@ -195,6 +228,52 @@ def episode_summary(rec: dict, ceiling: float | None) -> dict:
                 rho_moves=_spearman(rec["gains"], dc), rho_candidates_median=float(np.nanmedian(rho_c)),
                 rho_candidates_valid=int(np.isfinite(rho_c).sum()),
                 ceiling=ceiling, refusals=rec["refusals"], consumed_hidden=hidden, uncovered_last=last)
+
+
+def pooled_accuracy(records: list[dict]) -> dict | None:
+    """The occupancy accuracy by proxy class (`Probe._accuracy`), pooled over every diagnosed step of every
+    episode: per class its share of the proxies, the share truly occupied, and per answer source BCE (nats,
+    probabilities clipped to [1e-4, 1 - 1e-4]), precision and recall of occupied (p > 0.5). "constant" is the
+    best constant answer of the class (its own occupied share: optimistic, it reads the truth), the bound of
+    any fog. None when no record carries the accuracy."""
+    diags = [d["accuracy"] for r in records for d in r["diagnoses"] if "accuracy" in d]
+    if not diags:
+        return None
+    total = sum(d[c]["n"] for d in diags for c in STATES)
+    out = {}
+    for c in STATES:
+        n = sum(d[c]["n"] for d in diags)
+        occ = sum(d[c]["occupied"] for d in diags)
+        row = {"share": n / max(total, 1), "occupied": occ / max(n, 1), "n": n}
+        r = occ / max(n, 1)
+        q = min(max(r, 1e-4), 1 - 1e-4)
+        row["constant"] = {"bce": float(-(r * np.log(q) + (1 - r) * np.log1p(-q)))}
+        for src in ("learned", "carving"):
+            parts = [d[c][src] for d in diags if src in d[c]]
+            if not parts:
+                continue
+            tp, fp, fn = (sum(x[k] for x in parts) for k in ("tp", "fp", "fn"))
+            nn = sum(d[c]["n"] for d in diags if src in d[c])
+            row[src] = {"bce": sum(x["bce_sum"] for x in parts) / max(nn, 1),
+                        "precision": tp / (tp + fp) if tp + fp else float("nan"),
+                        "recall": tp / (tp + fn) if tp + fn else float("nan")}
+        out[c] = row
+    return out
+
+
+def accuracy_table(acc: dict) -> str:
+    names = {"never_seen": "never seen (no frustum)", "no_evidence": "occluded (in a frustum, no ray evidence)",
+             "carved_free": "carved free", "surface": "seen as surface"}
+    lines = ["| proxies | share | truly occupied | BCE learned | BCE carving | BCE best constant | "
+             "learned precision / recall | carving precision / recall |", "|---|---|---|---|---|---|---|---|"]
+    f = lambda v: "-" if v is None or not np.isfinite(v) else f"{v:.3f}"
+    for c in STATES:
+        r = acc[c]
+        le, ca = r.get("learned", {}), r.get("carving", {})
+        lines.append(f"| {names[c]} | {r['share']:.3f} | {r['occupied']:.3f} | {f(le.get('bce'))} | "
+                     f"{f(ca.get('bce'))} | {f(r['constant']['bce'])} | {f(le.get('precision'))} / "
+                     f"{f(le.get('recall'))} | {f(ca.get('precision'))} / {f(ca.get('recall'))} |")
+    return "\n".join(lines)
 
 
 def _flag_value(v) -> str:
@@ -236,6 +315,9 @@ def table(summary: dict) -> str:
               f"{np.nanmean([e['rho_moves'] for e in eps]):.2f}, over candidates (median of steps, mean of "
               f"episodes) {np.nanmean([e['rho_candidates_median'] for e in eps]):.2f}. The last columns are "
               f"at the last diagnosed step."]
+    if summary.get("accuracy"):
+        lines += ["", "Occupancy of every proxy against the truth, by proxy class, pooled over the diagnosed steps "
+                  "of these episodes:", "", accuracy_table(summary["accuracy"])]
     return "\n".join(lines)
 
 
@@ -365,6 +447,7 @@ def main():
                    date=time.strftime("%Y-%m-%d"), **meta,
                    episodes=[episode_summary(r, ceilings.get(r["scene"])) for r in records])
     summary["compare"] = comparisons(summary, args.compare)
+    summary["accuracy"] = pooled_accuracy(records)
     write_atomic(out / "summary.json", json.dumps(summary, indent=1) + "\n")
     if args.results:
         write_atomic(Path(args.results), json.dumps(summary, indent=1) + "\n")
