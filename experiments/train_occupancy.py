@@ -2,6 +2,8 @@
 
     python experiments/train_occupancy.py                  # the shipped run (<= 60 min on 2 CPU cores)
     python experiments/train_occupancy.py --smoke          # a 2-minute check of the whole pipeline
+    python experiments/train_occupancy.py --evaluate checkpoints/occupancy_small   # a checkpoint on the validation
+                                                           # set, by query class, against carving
 
 Data: `magijax.occupancy.data` examples from the 9 training bundled scenes + procedural shapes, cached as
 npz shards under ``--cache`` (resumable); validation on the 3 held-out scenes of `data.VAL_SCENES`.
@@ -70,6 +72,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", default=str(ROOT / "checkpoints" / "occupancy_small"))
     ap.add_argument("--docs", default=str(ROOT / "docs"))
     ap.add_argument("--smoke", action="store_true", help="tiny data and 60 steps, outputs under runs/smoke")
+    ap.add_argument("--evaluate", default=None, metavar="CHECKPOINT",
+                    help="only evaluate this checkpoint on the validation set (by query class) and write --eval-out")
+    ap.add_argument("--eval-out", default=None, help="--evaluate: the result file (default: print only)")
     args = ap.parse_args(argv)
     if args.smoke:
         args.train_examples, args.val_examples, args.procedural, args.steps = 40, 12, 4, 60
@@ -87,6 +92,8 @@ def main(argv=None) -> dict:
                          seed=args.seed, eval_every=400 if not args.smoke else 30, eval_examples=48)
     print(f"config: {cfg}\ndata: {dcfg}\ntrain: {tcfg}\nload average at start: {load_average()}", flush=True)
 
+    if args.evaluate:
+        return evaluate_only(args, D, M, T, dcfg)
     t0 = time.time()
     train_data = D.generate_split("train", args.train_examples, dcfg, args.cache, args.seed, args.procedural)
     val_data = D.generate_split("val", args.val_examples, dcfg, args.cache, args.seed)
@@ -135,6 +142,48 @@ def main(argv=None) -> dict:
     print(f"\ndata {t_data / 60:.1f} min, training {t_train / 60:.1f} min ({history['last_step']} steps), "
           f"final eval {t_eval:.0f} s; load average {load_end}", flush=True)
     return results
+
+
+def class_table(ev: dict) -> str:
+    """Markdown: BCE and precision / recall of occupied per query class (`train.QUERY_CLASSES`) for the model
+    and the carving baselines, with each class's share and its best constant (the class's own occupied share,
+    read from the answers: the bound of any fog)."""
+    from magijax.occupancy.train import QUERY_CLASSES
+
+    names = [n for n in ("learned", "learned_geometry_only", "carving", "carving_calibrated") if n in ev]
+    total = sum(ev["learned"][c]["n"] for c in QUERY_CLASSES)
+    lines = ["| queries | share | truly occupied | best constant BCE | " + " | ".join(f"{n} BCE" for n in names) +
+             " | learned precision / recall |", "|---|---|---|---|" + "---|" * len(names) + "---|"]
+    for c in QUERY_CLASSES:
+        m = ev["learned"][c]
+        r = min(max(m["occupied_share"], 1e-4), 1 - 1e-4)
+        const = -(r * np.log(r) + (1 - r) * np.log1p(-r))
+        lines.append(f"| {c} | {m['n'] / total:.3f} | {m['occupied_share']:.3f} | {const:.3f} | " +
+                     " | ".join(f"{ev[n][c]['bce']:.3f}" for n in names) +
+                     f" | {m['precision']:.3f} / {m['recall']:.3f} |")
+    return "\n".join(lines)
+
+
+def evaluate_only(args, D, M, T, dcfg) -> dict:
+    cfg, graphdef, params, info = M.load_checkpoint(args.evaluate)
+    if (cfg.global_points, cfg.local_k, cfg.local_scales, cfg.downsample) != (
+            dcfg.global_points, dcfg.local_k, dcfg.local_scales, dcfg.downsample):
+        dcfg = D.DataConfig(global_points=cfg.global_points, local_k=cfg.local_k, local_scales=cfg.local_scales,
+                            downsample=cfg.downsample)
+    t0 = time.time()
+    val_data = D.generate_split("val", args.val_examples, dcfg, args.cache, args.seed)
+    ev = T.evaluate(graphdef, params, cfg, val_data, geometry_only=True)
+    summary = {name: {part: {k: round(v, 4) if isinstance(v, float) else v for k, v in m.items()}
+                      for part, m in res.items()} for name, res in ev.items()}
+    text = class_table(summary)
+    print(text, flush=True)
+    out = {"checkpoint": str(args.evaluate), "weights_sha256": info.get("weights_sha256"),
+           "val_scenes": list(D.VAL_SCENES), "val_examples": int(len(val_data["queries"])),
+           "wall_s": round(time.time() - t0, 1), "machine": f"{platform.machine()} {os.cpu_count()} CPUs",
+           "metrics": summary, "table": text}
+    if args.eval_out:
+        Path(args.eval_out).write_text(json.dumps(out, indent=1) + "\n")
+    return out
 
 
 if __name__ == "__main__":

@@ -19,8 +19,9 @@ Every space has the same interface (`ActionSpace`)::
 
 `legal_moves(space, state, g, safety_radius)` adds the collision test of the planner: a move is valid when
 it stays in the camera box and does not bring the camera within ``safety_radius`` of an imagined-occupied
-Gaussian (opacity > 0.5) anywhere along its straight segment (`segment_blocked`). The true mesh is never
-consulted here.
+Gaussian (opacity > 0.5) anywhere along its straight segment (`segment_blocked`), or of a Gaussian marked
+``blocking`` (space no view has seen, with "look before moving": `config.ExploreConfig.look_first`). The true
+mesh is never consulted here.
 """
 
 from __future__ import annotations
@@ -448,7 +449,8 @@ def empty_moves(capacity: int) -> np.ndarray:
     return np.full((int(capacity), 2, 3), np.nan, np.float32)
 
 
-def legal_moves(space: ActionSpace, state, g, safety_radius, refused=None, flown=None) -> tuple[Any, jax.Array]:
+def legal_moves(space: ActionSpace, state, g, safety_radius, refused=None, flown=None,
+                blocking=None) -> tuple[Any, jax.Array]:
     """All successors of one pose and their validity for the planner.
 
     Args:
@@ -459,15 +461,19 @@ def legal_moves(space: ActionSpace, state, g, safety_radius, refused=None, flown
       refused: optional ``[M, 2, 3]`` moves the simulator refused before (`known_move`); they are invalid.
       flown: optional ``[M, 2, 3]`` moves the agent has flown (`known_move`); they are valid whatever the
         imagined occupancy says (the agent has been along them, so it can always retrace its path).
+      blocking: optional ``[N]`` bool, Gaussians that are obstacles whatever their opacity (e.g. the proxies no
+        view has seen: the agent moves only through space it has looked at).
 
     Returns: (successor states with leading ``[A]``, valid ``[A]`` bool): inside the camera box, not
-    blocked by an imagined-occupied Gaussian (opacity > 0.5) along the move (`segment_blocked`) unless
-    flown before, and not a known refused move.
+    blocked by an imagined-occupied (opacity > 0.5) or ``blocking`` Gaussian along the move
+    (`segment_blocked`) unless flown before, and not a known refused move.
     """
     nxt, ok = space.successors(state)
     p0 = space.position(state)
     p1 = space.position(nxt)  # [A, 3]
     occupied = g.opacity > OCCUPIED
+    if blocking is not None:
+        occupied = occupied | blocking
     blocked = moves_blocked(g.means, occupied, p0, p1, safety_radius)
     if flown is not None:
         blocked = blocked & ~known_move(p0, p1, jnp.asarray(flown, jnp.float32))

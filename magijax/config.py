@@ -75,6 +75,9 @@ class ExploreConfig:
     horizon: int = _f(10, "look-ahead moves N_d (greedy: 1)", "--nd")
     replan_every: int = _f(1, "moves executed between replans N_f, <= N_d (greedy: 1)", "--nf")
     safety_radii: float = _f(2.0, "planner collision radius, median proxy radii")
+    look_first: str = _f("indoor", "look before moving: proxies no view has seen are obstacles to every move "
+                         "(rotations stay free): in indoor scenes, always or never (authors: never)",
+                         choices=("indoor", "always", "never"))
     agent: str = _f("drone", "action space: the drone pose grid, or the wheeled robot (forward / turn +-10 deg, "
                     "camera 1.25 m above the floor below the start)", choices=("drone", "wheeled"))
     wheel_forward: float = _f(0.065, "wheeled robot: forward step, metres (the paper's 6.5 cm)")
@@ -87,6 +90,8 @@ class ExploreConfig:
     occupancy_budget: int | None = _f(2048, "proxies re-queried per step, stalest first (None: all)")
     trust_carving: bool = _f(True, "carved-free proxies never seen as surface get opacity 0 (authors: off)")
     fog: float = _f(0.15, "opacity in [0, 0.5] of proxies with no carving evidence (authors: 0)")
+    unknown_from_model: bool = _f(True, "with a fog, the occupancy backend's answer still counts for proxies with "
+                                  "no carving evidence (False: the fog alone)")
     fade_seen_through: bool = _f(True, "novelty *= 1 - visibility after each real view (authors: off)")
     mark_sensor_depth: bool = _f(True, "also mark Gaussians against the sensor's depth (authors: off)")
     keep_hidden: bool = _f(True, "a real view takes no novelty from Gaussians behind the sensed surface "
@@ -146,7 +151,8 @@ PRESETS = {
 }
 # rule sets: the values of the rule fields (the default rules are ExploreConfig's own defaults); the authors'
 # rules are `imagine.AUTHORS` as ExploreConfig fields (there the surface Gaussians are a share of the buffer)
-AUTHORS_RULES = {**{k: v for k, v in AUTHORS.items() if k != "surface_gaussians"}, "surface_share": 0.0}
+AUTHORS_RULES = {**{k: v for k, v in AUTHORS.items() if k != "surface_gaussians"}, "surface_share": 0.0,
+                 "look_first": "never"}
 RULES = {"default": {k: getattr(ExploreConfig(), k) for k in AUTHORS_RULES}, "authors": AUTHORS_RULES}
 
 

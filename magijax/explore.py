@@ -162,13 +162,14 @@ class Task:
     n_beams: jax.Array    # N_b (greedy 1)
     horizon: jax.Array    # N_d (greedy 1)
     n_f: jax.Array        # N_f: planned moves executed before the next plan (greedy 1)
+    look_first: jax.Array  # bool: the proxies no view has seen are obstacles (config look_first)
     active: jax.Array     # False for the padding episodes of a batch (they compute nothing)
 
 
 # ExploreConfig fields that are run-time values of a batch (in `Task`) or host-only (the coverage samples):
 # episodes that differ only in these can share a lockstep batch
 RUN_TIME_FIELDS = ("n_beams", "horizon", "replan_every", "safety_radii", "tolerance_radii", "n_samples",
-                   "wheel_forward")
+                   "wheel_forward", "look_first")
 
 
 def decision_kind(policy: str) -> str:
@@ -224,6 +225,13 @@ def observe_view(st: _Statics, agent: Agent, task: Task, c2w, depth) -> Agent:
     return agent.replace(gaussians=g, belief=belief)
 
 
+def blocking(agent: Agent, task: Task) -> jax.Array:
+    """``[N]`` bool: the proxies that are obstacles whatever their opacity: with ``task.look_first`` those no
+    view has seen (``map.seen_at == 0``), so the agent moves only through space it has looked at; none
+    otherwise."""
+    return task.look_first & (agent.belief.map.seen_at == 0)
+
+
 def plan(st: _Statics, agent: Agent, task: Task, key):
     """The beam-search policies' planning step (`policies.make_plan_step`: refresh, then search) with the
     episode's run-time N_b / N_d: (agent with the refreshed map, `planner.Plan`)."""
@@ -231,7 +239,7 @@ def plan(st: _Statics, agent: Agent, task: Task, key):
                            safety_radius=task.safety, max_beams=st.max_beams, max_horizon=st.max_horizon,
                            mode=st.mode)
     state = PlanState.create(config, agent.gaussians, agent.pose, n_beams=task.n_beams, horizon=task.horizon,
-                             refused=agent.refused, flown=agent.flown)
+                             refused=agent.refused, flown=agent.flown, blocking=blocking(agent, task))
     state, belief, p = make_plan_step(config, st.rules)(state, agent.belief, key)
     return agent.replace(gaussians=state.gaussians, belief=belief), p
 
@@ -257,12 +265,14 @@ def _decide(st: _Statics, agent: Agent, task: Task):
     g, belief = imagine.refresh(st.rules, agent.gaussians, agent.belief, k_occ)
     agent = agent.replace(gaussians=g, belief=belief)
     if st.kind == "random":
-        a = random_action(task.space, agent.pose, g, task.safety, k_act, refused=agent.refused, flown=agent.flown)
+        a = random_action(task.space, agent.pose, g, task.safety, k_act, refused=agent.refused, flown=agent.flown,
+                          blocking=blocking(agent, task))
     else:
         m = belief.map
         a, target, abandoned = frontier_action(task.space, agent.pose, g, task.safety, g.means, m.n_free,
                                                m.n_surface, task.neighbours, agent.target, agent.abandoned,
-                                               k_act, refused=agent.refused, flown=agent.flown)
+                                               k_act, refused=agent.refused, flown=agent.flown,
+                                               blocking=blocking(agent, task))
         agent = agent.replace(target=target, abandoned=abandoned)
     return agent, a, jnp.float32(0.0)
 
@@ -375,6 +385,7 @@ def _setup(scene: Scene, cfg: ExploreConfig, policy: str, seed: int, start: int 
     rules = imagine.ImagineConfig(backend=backend, online_lr=cfg.online_lr if cfg.occupancy == "learned" else 0.0,
                                   online_samples=cfg.online_samples, budget=cfg.occupancy_budget,
                                   trust_carving=cfg.trust_carving, fog=cfg.fog,
+                                  unknown_from_model=cfg.unknown_from_model,
                                   fade_seen_through=cfg.fade_seen_through, mark_sensor_depth=cfg.mark_sensor_depth,
                                   keep_hidden=cfg.keep_hidden,
                                   surface_gaussians=surface_gaussians(cfg))
@@ -396,7 +407,8 @@ def _setup(scene: Scene, cfg: ExploreConfig, policy: str, seed: int, start: int 
     task = Task(space=space, d_th=jnp.float32(scene.scale / 2.0), tolerance=jnp.float32(cfg.tolerance_radii * unit),
                 safety=jnp.float32(cfg.safety_radii * unit),
                 max_range=jnp.float32(DEFAULT_MAX_RANGE_FRACTION * scene.scale), neighbours=jnp.asarray(neighbours),
-                n_beams=jnp.int32(nb), horizon=jnp.int32(nh), n_f=jnp.int32(nf), active=jnp.ones((), bool))
+                n_beams=jnp.int32(nb), horizon=jnp.int32(nh), n_f=jnp.int32(nf),
+                look_first=jnp.asarray(looks_first(cfg, scene)), active=jnp.ones((), bool))
     map0 = init_map(cfg.surface_capacity, CAMERA_HISTORY, cfg.n_proxies, scene.scene_box,
                     points_per_view=cfg.points_per_view, seed=seed)
     agent = Agent(gaussians=Gaussians.from_proxies(proxies, np.full(len(proxies), 0.5, np.float32), radii=radii),
@@ -411,6 +423,12 @@ def _setup(scene: Scene, cfg: ExploreConfig, policy: str, seed: int, start: int 
     return _Setup(scene=scene, policy=policy, seed=seed, start=k_start, cfg=cfg, preset=preset,
                   checkpoint=checkpoint, statics=statics, task=task, agent=agent, cam_sensor=cam_sensor,
                   margin=0.5 * scene.ground_clearance, tracker=tracker)
+
+
+def looks_first(cfg: ExploreConfig, scene: Scene) -> bool:
+    """Whether the agent of an episode moves only through space some view has seen (``look_first``:
+    "indoor" = in indoor scenes)."""
+    return cfg.look_first == "always" or (cfg.look_first == "indoor" and scene.kind == "indoor")
 
 
 def surface_gaussians(cfg: ExploreConfig) -> int:

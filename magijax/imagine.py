@@ -22,7 +22,9 @@ Two pure functions, both inside the episode's compiled programs:
   the proxies carved free and never seen as surface get opacity 0, whatever the backend predicts. (d) With
   ``fog = a > 0`` every proxy with no carving evidence (never carved free, never seen as surface: never
   seen, or always behind a surface) gets opacity at least ``a`` (a fog, never an obstacle: ``a <= 0.5``), so
-  a move's gain counts the unknown space it would reveal; seen proxies not yet queried get 0.
+  a move's gain counts the unknown space it would reveal; seen proxies not yet queried get 0. With
+  ``unknown_from_model`` False they get exactly ``a``: the backend's answer counts only where the map has
+  carving evidence.
 
 `ImagineConfig` holds these rules; `AUTHORS` is the paper's map and novelty rules exactly (no fog, no
 trust_carving, no fading, marking against the rendered depth only). Every policy sees the same imagined
@@ -61,6 +63,8 @@ class ImagineConfig:
       budget: proxies whose occupancy is recomputed per refresh (None: all).
       trust_carving: carved-free proxies never seen as surface get opacity 0.
       fog: opacity in [0, 0.5] of the proxies with no carving evidence (0: none).
+      unknown_from_model: with a fog, the backend's answer still counts for the proxies with no carving
+        evidence (their opacity is the larger of the two); False: they get the fog alone.
       fade_seen_through: `observe` multiplies novelty by ``1 - visibility`` of each real view.
       mark_sensor_depth: `observe` also marks against the sensor's depth, not only the rendered one.
       keep_hidden: `observe` takes no novelty from the Gaussians the sensor could not have seen (behind the
@@ -76,6 +80,7 @@ class ImagineConfig:
     budget: int | None = None
     trust_carving: bool = True
     fog: float = 0.15
+    unknown_from_model: bool = True
     fade_seen_through: bool = True
     mark_sensor_depth: bool = True
     keep_hidden: bool = False
@@ -103,8 +108,8 @@ def check_rules(fog, budget, online_lr, online_samples) -> None:
 
 
 # The paper's own map and novelty rules (authors' code): what `ImagineConfig` turns off to match them.
-AUTHORS = dict(trust_carving=False, fog=0.0, fade_seen_through=False, mark_sensor_depth=False, keep_hidden=False,
-               surface_gaussians=0)
+AUTHORS = dict(trust_carving=False, fog=0.0, unknown_from_model=True, fade_seen_through=False,
+               mark_sensor_depth=False, keep_hidden=False, surface_gaussians=0)
 
 
 @struct.dataclass
@@ -214,5 +219,5 @@ def refresh(cfg: ImagineConfig, g: Gaussians, belief: Belief, key) -> tuple[Gaus
     if cfg.fog:  # seen but not yet queried: no Gaussian; unknown space: at least the fog
         a = jnp.float32(cfg.fog)
         op = jnp.where(seen, jnp.where(m.queried_at > 0, g.opacity, 0.0), a)
-        g = g.replace(opacity=jnp.where(unknown, jnp.maximum(op, a), op))
+        g = g.replace(opacity=jnp.where(unknown, jnp.maximum(op, a) if cfg.unknown_from_model else a, op))
     return g, belief.replace(map=m, params=params, opt_state=opt_state, loss=loss)

@@ -109,7 +109,7 @@ class Problem:
 
     Arrays: g (`Gaussians`, ``[N]``), cam, space, d_th / tolerance / safety_radius (float32 metres),
     first_ok ``[A]`` bool (moves allowed from the start pose), refused / flown ``[M, 2, 3]`` move memories
-    (or None), n_beams / horizon (int32, run-time N_b / N_d). Static: max_beams (beam slots, >= 2),
+    (or None), blocking ``[N]`` bool (Gaussians that are obstacles whatever their opacity, or None), n_beams / horizon (int32, run-time N_b / N_d). Static: max_beams (beam slots, >= 2),
     n_out / t_out (the caller's static N_b / N_d maxima), per_batch (views per render-loop iteration),
     mode and render_options (the renderer's static settings).
     """
@@ -125,6 +125,7 @@ class Problem:
     flown: jax.Array
     n_beams: jax.Array
     horizon: jax.Array
+    blocking: jax.Array = None
     max_beams: int = struct.field(pytree_node=False, default=2)
     n_out: int = struct.field(pytree_node=False, default=1)
     t_out: int = struct.field(pytree_node=False, default=1)
@@ -232,7 +233,8 @@ def expand(p: Problem, beams: BeamState, t) -> tuple[Any, jax.Array]:
     """Every beam's successors under every action, flattened to ``[B * A]`` (candidate ``b * A + a``), and
     their validity: a legal move (`actions.legal_moves`) from a live beam, and at step ``t = 0`` one the
     start pose allows (``p.first_ok``)."""
-    nxt, ok = jax.vmap(lambda s: legal_moves(p.space, s, p.g, p.safety_radius, p.refused, p.flown))(beams.pose)
+    nxt, ok = jax.vmap(lambda s: legal_moves(p.space, s, p.g, p.safety_radius, p.refused, p.flown,
+                                             p.blocking))(beams.pose)
     valid = ok & (beams.value > -jnp.inf)[:, None]
     if p.first_ok is not None:  # moves from the start pose known to be impossible (e.g. refused before)
         valid = valid & ((t > 0) | p.first_ok[None, :])
@@ -432,7 +434,7 @@ def search(p: Problem, start, view_cache: bool = True) -> Plan:
 
 def problem(g, cam: Camera, space: ActionSpace, n_beams, horizon, d_th, tolerance, safety_radius, *,
             max_beams: int, max_horizon: int, mode: str | None = None, render_batch: int | None = None,
-            render_options: tuple = (), first_ok=None, refused=None, flown=None) -> Problem:
+            render_options: tuple = (), first_ok=None, refused=None, flown=None, blocking=None) -> Problem:
     """The `Problem` of one search (traceable; the keyword sizes and settings are static)."""
     # At least two beam slots and two scan steps inside (the extra ones stay dead / masked): a beam axis
     # of size 1 or a scan of length 1 lets XLA simplify (inline, hoist) around the render and fuse it
@@ -446,7 +448,7 @@ def problem(g, cam: Camera, space: ActionSpace, n_beams, horizon, d_th, toleranc
     return Problem(g=g, cam=cam, space=space, d_th=jnp.asarray(d_th, jnp.float32),
                    tolerance=jnp.asarray(tolerance, jnp.float32),
                    safety_radius=jnp.asarray(safety_radius, jnp.float32), first_ok=first_ok, refused=refused,
-                   flown=flown, n_beams=jnp.clip(jnp.asarray(n_beams, jnp.int32), 1, max_beams),
+                   flown=flown, blocking=blocking, n_beams=jnp.clip(jnp.asarray(n_beams, jnp.int32), 1, max_beams),
                    horizon=jnp.clip(jnp.asarray(horizon, jnp.int32), 0, max_horizon), max_beams=inner,
                    n_out=max_beams, t_out=max_horizon, per_batch=min(render_batch, inner * space.n_actions),
                    mode=mode or DEFAULT_MODE, render_options=render_options)
@@ -641,6 +643,8 @@ class PlanState:
       flown: ``[M, 2, 3]`` (start, end) positions of moves the agent has flown (NaN rows empty): valid at every
         step of the search, in both directions, whatever the imagined occupancy (`actions.legal_moves`).
         None: none.
+      blocking: ``[N]`` bool, Gaussians that are obstacles to every move of the search whatever their opacity
+        (`actions.legal_moves`; "look before moving": the proxies no view has seen). None: none.
     """
 
     gaussians: Any
@@ -650,10 +654,11 @@ class PlanState:
     first_ok: jax.Array = None
     refused: jax.Array = None
     flown: jax.Array = None
+    blocking: jax.Array = None
 
     @classmethod
     def create(cls, config: PlannerConfig, gaussians, pose, n_beams=None, horizon=None, *, first_ok=None,
-               refused=None, flown=None) -> "PlanState":
+               refused=None, flown=None, blocking=None) -> "PlanState":
         nb = config.max_beams if n_beams is None else n_beams
         nh = config.max_horizon if horizon is None else horizon
         for v, hi, what in ((nb, config.max_beams, "n_beams"), (nh, config.max_horizon, "horizon")):
@@ -666,8 +671,13 @@ class PlanState:
         if ok.shape != (n_act,):
             raise ValueError(f"first_ok must have shape [{n_act}], got {ok.shape}")
         refused, flown = (_move_memory(m, what) for m, what in ((refused, "refused"), (flown, "flown")))
+        if blocking is not None:
+            blocking = jnp.asarray(blocking, bool)
+            if blocking.shape != gaussians.opacity.shape:
+                raise ValueError(f"blocking must have the Gaussians' shape {gaussians.opacity.shape}, got "
+                                 f"{blocking.shape}")
         return cls(gaussians=gaussians, pose=pose, n_beams=jnp.asarray(nb, jnp.int32),
-                   horizon=jnp.asarray(nh, jnp.int32), first_ok=ok, refused=refused, flown=flown)
+                   horizon=jnp.asarray(nh, jnp.int32), first_ok=ok, refused=refused, flown=flown, blocking=blocking)
 
 
 def make_plan_step(config: PlannerConfig):
@@ -687,7 +697,7 @@ def make_plan_step(config: PlannerConfig):
                     config.tolerance, config.safety_radius, max_beams=config.max_beams,
                     max_horizon=config.max_horizon, mode=config.mode, render_batch=config.render_batch,
                     render_options=_options(config.render_options), first_ok=state.first_ok,
-                    refused=state.refused, flown=state.flown)
+                    refused=state.refused, flown=state.flown, blocking=state.blocking)
         return search(p, state.pose, config.view_cache)
 
     return plan_step

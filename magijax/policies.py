@@ -47,18 +47,23 @@ def make_plan_step(config: PlannerConfig, imagine: ImagineConfig):
 
     def plan_step(state: PlanState, belief: Belief, key):
         g, belief = refresh(imagine, state.gaussians, belief, key)
-        plan = search(state.replace(gaussians=with_surface(imagine, g, belief.map)))
+        drawn = with_surface(imagine, g, belief.map)
+        block = state.blocking
+        if block is not None and block.shape[0] < drawn.opacity.shape[0]:  # the surface Gaussians: as they are
+            block = jnp.concatenate([block, jnp.zeros(drawn.opacity.shape[0] - block.shape[0], bool)])
+        plan = search(state.replace(gaussians=drawn, blocking=block))
         return state.replace(gaussians=g), belief, plan
 
     return plan_step
 
 
-def random_action(space, pose, g, safety_radius, key, allowed=None, refused=None, flown=None) -> jax.Array:
+def random_action(space, pose, g, safety_radius, key, allowed=None, refused=None, flown=None,
+                  blocking=None) -> jax.Array:
     """A uniformly drawn valid action (int32), or ``NO_ACTION`` when no move is valid.
     ``allowed: [A]`` bool further restricts the moves (e.g. not those refused at this pose); ``refused:
-    [M, 2, 3]`` moves the simulator refused before, ``flown: [M, 2, 3]`` moves the agent has flown
-    (`legal_moves`)."""
-    _, ok = legal_moves(space, pose, g, safety_radius, refused, flown)
+    [M, 2, 3]`` moves the simulator refused before, ``flown: [M, 2, 3]`` moves the agent has flown,
+    ``blocking: [N]`` Gaussians that are obstacles whatever their opacity (`legal_moves`)."""
+    _, ok = legal_moves(space, pose, g, safety_radius, refused, flown, blocking)
     ok = ok if allowed is None else ok & allowed
     score = jnp.where(ok, jax.random.uniform(key, ok.shape), -1.0)
     return jnp.where(jnp.any(ok), jnp.argmax(score), NO_ACTION).astype(jnp.int32)
@@ -87,17 +92,18 @@ def frontier_mask(n_free, n_surface, neighbours) -> jax.Array:
 
 
 def frontier_action(space, pose, g, safety_radius, proxies, n_free, n_surface, neighbours, target, abandoned,
-                    fallback_key, allowed=None, refused=None, flown=None) -> tuple[jax.Array, jax.Array, jax.Array]:
+                    fallback_key, allowed=None, refused=None, flown=None,
+                    blocking=None) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Next move towards a frontier proxy: (action int32 or ``NO_ACTION``, target index, abandoned ``[N]``).
 
     Each move maximises ``score(p') = -|p' - target| + w * cell * cos(view', target - p')`` over the valid
     moves: approach first, then turn to face the target. The agent keeps its target (``target``, -1 = none)
     while it is a frontier and some move still scores better than the current pose; a target it can no longer
     improve on is abandoned (``abandoned``, never chosen again) and the nearest other frontier proxy at least
-    one cell away becomes the target. With no frontier left, a random valid move. ``allowed``, ``refused``
-    and ``flown`` as in `random_action`.
+    one cell away becomes the target. With no frontier left, a random valid move. ``allowed``, ``refused``,
+    ``flown`` and ``blocking`` as in `random_action`.
     """
-    nxt, ok = legal_moves(space, pose, g, safety_radius, refused, flown)
+    nxt, ok = legal_moves(space, pose, g, safety_radius, refused, flown, blocking)
     ok = ok if allowed is None else ok & allowed
     here = space.position(pose)
     cell = jnp.min(getattr(space, "cell_size", jnp.ones(3)))
@@ -123,5 +129,5 @@ def frontier_action(space, pose, g, safety_radius, proxies, n_free, n_surface, n
     t_new = jnp.where((t_old >= 0) & ~stuck, t_old, nearest(front & ~abandoned))
     s = jnp.where(ok, scores(t_new)[1:], -jnp.inf)
     act = jnp.where(jnp.any(ok), jnp.argmax(s), NO_ACTION).astype(jnp.int32)
-    rand = random_action(space, pose, g, safety_radius, fallback_key, allowed, refused, flown)
+    rand = random_action(space, pose, g, safety_radius, fallback_key, allowed, refused, flown, blocking)
     return jnp.where(t_new >= 0, act, rand), t_new, abandoned

@@ -242,3 +242,22 @@ def test_imagination_probe_reads_episodes_without_changing_them():
     assert [d["t"] for d in probe.diagnoses[0]] == [0, 2, 4]
     d = probe.diagnoses[0][-1]
     assert np.isclose(sum(d[k] for k in probe_mod.STATES), 1.0)
+    # the occupancy accuracy: every proxy in exactly one class; per answer source, the confusion counts add up
+    # to the truly occupied ones of the class; pooled BCE is the mean of the per-proxy losses
+    acc = d["accuracy"]
+    total = sum(acc[c]["n"] for c in probe_mod.STATES)
+    assert total == seen.config["n_proxies"]
+    for c in probe_mod.STATES:
+        for src in ("learned", "carving"):
+            r = acc[c][src]
+            assert r["tp"] + r["fn"] == acc[c]["occupied"] and r["tp"] + r["fp"] <= acc[c]["n"]
+            assert r["bce_sum"] >= 0
+    pooled = probe_mod.pooled_accuracy([dict(diagnoses=probe.diagnoses[0])])
+    for c in probe_mod.STATES:
+        nn = sum(x["accuracy"][c]["n"] for x in probe.diagnoses[0])
+        want = sum(x["accuracy"][c]["learned"]["bce_sum"] for x in probe.diagnoses[0]) / max(nn, 1)
+        assert np.isclose(pooled[c]["learned"]["bce"], want) and np.isclose(pooled[c]["share"] * 3 * total, nn)
+    # carving answers 0.5 where it has no evidence: its BCE there is exactly log 2
+    for c in ("never_seen", "no_evidence"):
+        if acc[c]["n"]:
+            assert np.isclose(acc[c]["carving"]["bce_sum"] / acc[c]["n"], np.log(2), rtol=1e-6)

@@ -172,3 +172,17 @@ def test_wall_blocks_moves_through_it():
     # at the box edge the outward move is illegal even without obstacles
     _, v_edge = legal_moves(SPACE, SPACE.state((0, 0, 0, 0, 0)), _G(wall, np.zeros(len(wall))), 0.5)
     np.testing.assert_array_equal(v_edge, [True, False, True, False, True, False, True, False, True, True])
+    # a transparent wall marked blocking (never seen, with "look before moving") is an obstacle like an opaque
+    # one; a blocking mask that marks nothing changes nothing; a flown move stays valid through it
+    clear = _G(wall, np.full(len(wall), 0.15))
+    np.testing.assert_array_equal(legal_moves(SPACE, s, clear, 0.5, blocking=np.ones(len(wall), bool))[1], want)
+    np.testing.assert_array_equal(legal_moves(SPACE, s, clear, 0.5, blocking=np.zeros(len(wall), bool))[1],
+                                  want | (np.arange(10) == 0))
+    half = wall[:, 1] < 0  # only the wall's half at y < 0 (the move, at y = -2, crosses it)
+    np.testing.assert_array_equal(legal_moves(SPACE, s, clear, 0.5, blocking=half)[1], want)
+    np.testing.assert_array_equal(legal_moves(SPACE, s, clear, 0.5, blocking=~half & (wall[:, 1] > 2))[1],
+                                  want | (np.arange(10) == 0))
+    flown = empty_moves(2)
+    p0 = np.asarray(SPACE.position(s))
+    flown[0] = [p0, p0 + [4.0, 0, 0]]
+    assert bool(legal_moves(SPACE, s, clear, 0.5, flown=flown, blocking=np.ones(len(wall), bool))[1][0])

@@ -24,8 +24,9 @@ def test_the_default_is_the_cpu_preset_and_authors_rules_apply_to_any_size():
         assert {k: getattr(authors, k) for k in AUTHORS_RULES} == AUTHORS_RULES
         # only the rules change: the sizes stay the preset's
         assert dataclasses.replace(authors, **{k: getattr(preset, k) for k in AUTHORS_RULES}) == preset
-    assert AUTHORS_RULES == dict(trust_carving=False, fog=0.0, fade_seen_through=False, mark_sensor_depth=False,
-                                 keep_hidden=False, surface_share=0.0)
+    assert AUTHORS_RULES == dict(trust_carving=False, fog=0.0, unknown_from_model=True, fade_seen_through=False,
+                                 mark_sensor_depth=False,
+                                 keep_hidden=False, surface_share=0.0, look_first="never")
     assert RULES["default"] == {k: getattr(ExploreConfig(), k) for k in AUTHORS_RULES}
     # a rule set is a set of values: the default rules undo the authors' ones
     assert resolve(config=resolve("tiny", "authors"), rules="default") == PRESETS["tiny"]
@@ -33,8 +34,9 @@ def test_the_default_is_the_cpu_preset_and_authors_rules_apply_to_any_size():
 
 OTHER = dict(plan_height=30, plan_width=50, sensor_height=31, sensor_width=51, fov_y_deg=70.0, n_proxies=3000,
              surface_capacity=4096, points_per_view=64, n_samples=6000, n_beams=4, horizon=5, replan_every=2,
-             safety_radii=1.5, agent="wheeled", wheel_forward=0.25, mode="exact", occupancy="oracle", tolerance_radii=3.0, online_lr=0.001,
-             online_samples=256, occupancy_budget=None, trust_carving=False, fog=0.3, fade_seen_through=False,
+             safety_radii=1.5, look_first="always", agent="wheeled", wheel_forward=0.25, mode="exact", occupancy="oracle", tolerance_radii=3.0, online_lr=0.001,
+             online_samples=256, occupancy_budget=None, trust_carving=False, fog=0.3,
+             unknown_from_model=False, fade_seen_through=False,
              mark_sensor_depth=False, keep_hidden=not PRESETS["tiny"].keep_hidden, surface_share=0.5)
 
 

@@ -404,6 +404,7 @@ def make_example(task: Task, dcfg: DataConfig, rng: np.random.Generator) -> dict
             "camera_valid": np.asarray(state.camera_valid),
             "queries": q_n, "labels": labels.astype(np.uint8), "near": near,
             "n_free": np.asarray(state.n_free).astype(np.int16), "n_surface": np.asarray(state.n_surface).astype(np.int16),
+            "seen": np.asarray(state.seen_at) > 0,
             "nb_idx": np.asarray(nb).astype(np.int16), "nb_mask": np.asarray(nbm), "g_idx": np.asarray(g).astype(np.int16),
             "g_mask": np.asarray(gm), "n_views": np.int32(n), "radius": np.float32(radius)}
 
@@ -446,7 +447,7 @@ def generate_split(split: str, n_examples: int, dcfg: DataConfig, cache_dir="run
     from tqdm import tqdm
 
     key = json.dumps({"split": split, "n": n_examples, "cfg": dcfg.to_dict(), "seed": seed,
-                      "n_procedural": n_procedural, "shell": SHELL_FRACTION, "v": 4}, sort_keys=True)
+                      "n_procedural": n_procedural, "shell": SHELL_FRACTION, "v": 5}, sort_keys=True)
     tag = hashlib.sha256(key.encode()).hexdigest()[:10]
     cache = Path(cache_dir)
     cache.mkdir(parents=True, exist_ok=True)

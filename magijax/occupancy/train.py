@@ -196,6 +196,8 @@ def occupancy_metrics(prob, labels, near, eps: float = BCE_EPS) -> dict:
     union = np.sum(pred | y)
     tp_n = np.sum(pred & y & nr)
     return {"bce": bce, "iou": float(np.sum(pred & y) / max(union, 1)), "accuracy": float(np.mean(pred == y)),
+            "precision": float(np.sum(pred & y) / max(np.sum(pred), 1)),
+            "recall": float(np.sum(pred & y) / max(np.sum(y), 1)),
             "near_precision": float(tp_n / max(np.sum(pred & nr), 1)),
             "near_recall": float(tp_n / max(np.sum(y & nr), 1)), "n": int(len(y)),
             "occupied_share": float(y.mean())}
@@ -221,6 +223,20 @@ def calibrated_carving(data: dict, idx=None, rule: str = "surface_wins") -> np.n
     return out
 
 
+QUERY_CLASSES = ("never_seen", "occluded", "carved_free", "surface")
+
+
+def query_classes(data: dict, idx) -> dict:
+    """Masks of the queries by what the map knows of them (as `carving_evidence` with ``surface_wins``):
+    ``never_seen`` (never inside a view frustum), ``occluded`` (inside one, no ray evidence), ``carved_free``,
+    ``surface``. Empty when the data carry no ``seen`` (caches written before it was stored)."""
+    if "seen" not in data:
+        return {}
+    seen, n_free, n_surf = (np.asarray(data[k])[idx] for k in ("seen", "n_free", "n_surface"))
+    return {"never_seen": ~seen, "occluded": seen & (n_free == 0) & (n_surf == 0),
+            "carved_free": seen & (n_free > 0) & (n_surf == 0), "surface": seen & (n_surf > 0)}
+
+
 def evaluate(graphdef, params, cfg: OccupancyConfig, data: dict, idx=None, geometry_only: bool = False) -> dict:
     """Validation metrics of the model and of the carving baselines on the same queries, pooled and per
     task (scene) and split by query kind (``uniform`` = in the box, like the planner's proxies).
@@ -234,10 +250,13 @@ def evaluate(graphdef, params, cfg: OccupancyConfig, data: dict, idx=None, geome
     if geometry_only and cfg.evidence_features:
         preds["learned_geometry_only"] = predict_examples(graphdef, params, cfg, data, idx, evidence=False)
     out = {}
+    classes = query_classes(data, idx)
     for name, p in preds.items():
         res = {"all": occupancy_metrics(p, labels, near),
                "uniform": occupancy_metrics(p[~near], labels[~near], near[~near]),
                "near": occupancy_metrics(p[near], labels[near], near[near])}
+        for cls, sel in classes.items():
+            res[cls] = occupancy_metrics(p[sel], labels[sel], near[sel])
         if "task_names" in data:
             names = np.asarray(data["task_names"])
             for t in np.unique(data["task"][idx]):
