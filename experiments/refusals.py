@@ -1,0 +1,82 @@
+"""Where the simulator refused an episode's moves, and what the agent's map knew there.
+
+    python experiments/refusals.py --scene openarena_oa_dm4 --start 1                   # today's defaults
+    python experiments/refusals.py --scene openarena_oa_dm4 --start 1 --look-first never
+
+Runs one episode (`explore_batch`, the benchmark's seed = start) with a probe that keeps, after every decision,
+the agent's map (surface buffer, ``seen_at``, carving counts) and its proposed move. For every refused move:
+the distance along it to the true mesh (the first hit), the distance from that hit point to the nearest point
+of the map's surface buffer (the wall was seen if this is small), the share of the 8 proxies nearest the hit
+point that some view had inside its frustum, the largest opacity among them, and the move's vertical part.
+Prints one row per refusal and writes them with the episode's coverage to ``--out`` (JSON).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import jax
+import numpy as np
+from scipy.spatial import cKDTree
+
+from magijax.config import add_arguments, overrides_from
+from magijax.explore import explore_batch
+from magijax.scene import load_scene
+from magijax.sensor import first_hits
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scene", default="openarena_oa_dm4")
+    ap.add_argument("--start", type=int, default=1)
+    ap.add_argument("--policy", default="magician")
+    ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--out", default=None, help="JSON result file (default: print only)")
+    add_arguments(ap)
+    args = ap.parse_args()
+    fields = overrides_from(args)
+    scene = load_scene(args.scene)
+    log = []
+
+    def probe(t, setups, agents, tasks):
+        a = jax.device_get(jax.tree_util.tree_map(lambda x: x[0], agents))
+        m = a.belief.map
+        n = min(int(m.point_count), m.points.shape[0])
+        log.append(dict(move=np.asarray(a.move, np.float64), surface=np.asarray(m.points)[:n],
+                        seen=np.asarray(m.seen_at) > 0, opacity=np.asarray(a.gaussians.opacity),
+                        means=np.asarray(a.gaussians.means)))
+
+    spec = dict(scene=scene, policy=args.policy, seed=args.start, start=args.start, **fields)
+    ep = explore_batch([spec], args.steps, args.preset, rules=args.rules, probe=probe)[0]
+    rows = []
+    for t in np.flatnonzero(ep.refused):
+        L = log[t]
+        p0, p1 = L["move"]
+        d = p1 - p0
+        length = float(np.linalg.norm(d))
+        if length == 0:
+            continue
+        dist, _ = first_hits(scene.intersector, p0[None], (d / length)[None])
+        hit = p0 + d / length * min(float(dist[0]), length)
+        to_surface = float(cKDTree(L["surface"]).query(hit)[0]) if len(L["surface"]) else float("inf")
+        _, near = cKDTree(L["means"]).query(hit, k=8)
+        rows.append(dict(t=int(t), length=length, hit=float(dist[0]), hit_to_seen_surface=to_surface,
+                         near_proxies_seen=float(L["seen"][near].mean()),
+                         near_max_opacity=float(L["opacity"][near].max()), dz=float(d[2])))
+    print(f"{args.scene} start {args.start} {args.policy}: {ep.refusals} refusals, final coverage "
+          f"{ep.final_coverage:.3f}, AUC {ep.auc:.3f}")
+    print("| step | move (m) | hit at (m) | hit to seen surface (m) | near proxies seen | max opacity | dz (m) |")
+    print("|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['t']} | {r['length']:.2f} | {r['hit']:.2f} | {r['hit_to_seen_surface']:.2f} | "
+              f"{r['near_proxies_seen']:.2f} | {r['near_max_opacity']:.2f} | {r['dz']:+.2f} |")
+    if args.out:
+        Path(args.out).write_text(json.dumps(dict(scene=args.scene, start=args.start, policy=args.policy,
+                                                  fields=fields, refusals=int(ep.refusals), auc=float(ep.auc),
+                                                  final=float(ep.final_coverage), rows=rows), indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
