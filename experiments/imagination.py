@@ -318,6 +318,9 @@ def table(summary: dict) -> str:
     if summary.get("accuracy"):
         lines += ["", "Occupancy of every proxy against the truth, by proxy class, pooled over the diagnosed steps "
                   "of these episodes:", "", accuracy_table(summary["accuracy"])]
+        for kind, acc in (summary.get("accuracy_by_kind") or {}).items():
+            if acc and len(summary["accuracy_by_kind"]) > 1:
+                lines += ["", f"The same, {kind} scenes only:", "", accuracy_table(acc)]
     return "\n".join(lines)
 
 
@@ -448,6 +451,10 @@ def main():
                    episodes=[episode_summary(r, ceilings.get(r["scene"])) for r in records])
     summary["compare"] = comparisons(summary, args.compare)
     summary["accuracy"] = pooled_accuracy(records)
+    if summary["accuracy"]:
+        kinds = {n: load_scene(n, args.scenes_dir).kind for n in {r["scene"] for r in records}}
+        summary["accuracy_by_kind"] = {k: pooled_accuracy([r for r in records if kinds[r["scene"]] == k])
+                                       for k in sorted(set(kinds.values()))}
     write_atomic(out / "summary.json", json.dumps(summary, indent=1) + "\n")
     if args.results:
         write_atomic(Path(args.results), json.dumps(summary, indent=1) + "\n")
