@@ -8,7 +8,10 @@ the agent's map (surface buffer, ``seen_at``, carving counts) and its proposed m
 the distance along it to the true mesh (the first hit), the distance from that hit point to the nearest point
 of the map's surface buffer (the wall was seen if this is small), the share of the 8 proxies nearest the hit
 point that some view had inside its frustum, the largest opacity among them, and the move's vertical part.
-Prints one row per refusal and writes them with the episode's coverage to ``--out`` (JSON).
+Prints one row per refusal and writes them with the episode's coverage to ``--out`` (JSON). ``--inspect
+25,40`` also prints, at those steps, each move's state: illegal (the camera box), blocked by an
+imagined-occupied proxy, blocked by a never-seen proxy (`actions.moves_blocked`, the planner's test), and how
+many proxies no view has seen.
 """
 
 from __future__ import annotations
@@ -21,8 +24,10 @@ import jax
 import numpy as np
 from scipy.spatial import cKDTree
 
+from magijax.actions import DRONE_ACTIONS, WHEELED_ACTIONS, moves_blocked
 from magijax.config import add_arguments, overrides_from
 from magijax.explore import explore_batch
+from magijax.gaussians import OCCUPIED
 from magijax.scene import load_scene
 from magijax.sensor import first_hits
 
@@ -34,9 +39,11 @@ def main():
     ap.add_argument("--policy", default="magician")
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--out", default=None, help="JSON result file (default: print only)")
+    ap.add_argument("--inspect", default="", help="comma-separated steps at which to print every move's state")
     add_arguments(ap)
     args = ap.parse_args()
     fields = overrides_from(args)
+    inspect = {int(x) for x in args.inspect.split(",") if x}
     scene = load_scene(args.scene)
     log = []
 
@@ -47,6 +54,19 @@ def main():
         log.append(dict(move=np.asarray(a.move, np.float64), surface=np.asarray(m.points)[:n],
                         seen=np.asarray(m.seen_at) > 0, opacity=np.asarray(a.gaussians.opacity),
                         means=np.asarray(a.gaussians.means)))
+        if t in inspect:
+            task = jax.device_get(jax.tree_util.tree_map(lambda x: x[0], tasks))
+            nxt, ok = task.space.successors(a.pose)
+            p0, p1 = task.space.position(a.pose), task.space.position(nxt)
+            means, safety = log[-1]["means"], float(task.safety)
+            occ = np.asarray(moves_blocked(means, log[-1]["opacity"] > OCCUPIED, p0, p1, safety))
+            uns = np.asarray(moves_blocked(means, ~log[-1]["seen"], p0, p1, safety))
+            state = ["illegal" if not o else "occupied" if b else "never seen" if u else "free"
+                     for o, b, u in zip(np.asarray(ok), occ, uns)]
+            print(f"step {t}: camera at {np.asarray(p0, np.float64).round(2).tolist()}, safety radius {safety:.2f} m, "
+                  f"{int((~log[-1]['seen']).sum())} proxies never seen; moves: " + ", ".join(f"{name} {st}" for name, st in zip(
+                      DRONE_ACTIONS if len(state) == len(DRONE_ACTIONS) else WHEELED_ACTIONS, state)),
+                  flush=True)
 
     spec = dict(scene=scene, policy=args.policy, seed=args.start, start=args.start, **fields)
     ep = explore_batch([spec], args.steps, args.preset, rules=args.rules, probe=probe)[0]
