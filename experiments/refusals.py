@@ -10,8 +10,9 @@ of the map's surface buffer (the wall was seen if this is small), the share of t
 point that some view had inside its frustum, the largest opacity among them, and the move's vertical part.
 Prints one row per refusal and writes them with the episode's coverage to ``--out`` (JSON). ``--inspect
 25,40`` also prints, at those steps, each move's state: illegal (the camera box), blocked by an
-imagined-occupied proxy, blocked by a never-seen proxy (`actions.moves_blocked`, the planner's test), and how
-many proxies no view has seen.
+imagined-occupied proxy, blocked by a never-seen proxy (an obstacle only with ``look_first`` on), else free,
+and how many proxies no view has seen. The test is `actions.moves_blocked` on the proxies alone: the search
+also avoids the surface Gaussians and the refused moves, and may take flown ones.
 """
 
 from __future__ import annotations
@@ -63,10 +64,10 @@ def main():
             uns = np.asarray(moves_blocked(means, ~log[-1]["seen"], p0, p1, safety))
             state = ["illegal" if not o else "occupied" if b else "never seen" if u else "free"
                      for o, b, u in zip(np.asarray(ok), occ, uns)]
-            print(f"step {t}: camera at {np.asarray(p0, np.float64).round(2).tolist()}, safety radius {safety:.2f} m, "
-                  f"{int((~log[-1]['seen']).sum())} proxies never seen; moves: " + ", ".join(f"{name} {st}" for name, st in zip(
-                      DRONE_ACTIONS if len(state) == len(DRONE_ACTIONS) else WHEELED_ACTIONS, state)),
-                  flush=True)
+            names = DRONE_ACTIONS if len(state) == len(DRONE_ACTIONS) else WHEELED_ACTIONS
+            print(f"step {t}: camera at {np.asarray(p0, np.float64).round(2).tolist()}, safety radius "
+                  f"{safety:.2f} m, {int((~log[-1]['seen']).sum())} proxies never seen; moves: "
+                  + ", ".join(f"{name} {st}" for name, st in zip(names, state)), flush=True)
 
     spec = dict(scene=scene, policy=args.policy, seed=args.start, start=args.start, **fields)
     ep = explore_batch([spec], args.steps, args.preset, rules=args.rules, probe=probe)[0]

@@ -76,7 +76,7 @@ class ExploreConfig:
     replan_every: int = _f(1, "moves executed between replans N_f, <= N_d (greedy: 1)", "--nf")
     safety_radii: float = _f(2.0, "planner collision radius, median proxy radii")
     look_first: str = _f("indoor", "look before moving: proxies no view has seen are obstacles to every move "
-                         "(rotations stay free): in indoor scenes, always or never (authors: never)",
+                         "(rotations stay free): for the drone in indoor scenes, always or never (authors: never)",
                          choices=("indoor", "always", "never"))
     agent: str = _f("drone", "action space: the drone pose grid, or the wheeled robot (forward / turn +-10 deg, "
                     "camera 1.25 m above the floor below the start)", choices=("drone", "wheeled"))

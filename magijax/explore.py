@@ -427,8 +427,10 @@ def _setup(scene: Scene, cfg: ExploreConfig, policy: str, seed: int, start: int 
 
 def looks_first(cfg: ExploreConfig, scene: Scene) -> bool:
     """Whether the agent of an episode moves only through space some view has seen (``look_first``:
-    "indoor" = in indoor scenes)."""
-    return cfg.look_first == "always" or (cfg.look_first == "indoor" and scene.kind == "indoor")
+    "indoor" = the drone in indoor scenes; the wheeled robot's level camera can never look at the space above
+    and below it, so only "always" turns the rule on for it)."""
+    return cfg.look_first == "always" or (cfg.look_first == "indoor" and scene.kind == "indoor"
+                                          and cfg.agent == "drone")
 
 
 def surface_gaussians(cfg: ExploreConfig) -> int:

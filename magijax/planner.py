@@ -109,7 +109,8 @@ class Problem:
 
     Arrays: g (`Gaussians`, ``[N]``), cam, space, d_th / tolerance / safety_radius (float32 metres),
     first_ok ``[A]`` bool (moves allowed from the start pose), refused / flown ``[M, 2, 3]`` move memories
-    (or None), blocking ``[N]`` bool (Gaussians that are obstacles whatever their opacity, or None), n_beams / horizon (int32, run-time N_b / N_d). Static: max_beams (beam slots, >= 2),
+    (or None), blocking ``[N]`` bool (Gaussians that are obstacles whatever their opacity, or None),
+    n_beams / horizon (int32, run-time N_b / N_d). Static: max_beams (beam slots, >= 2),
     n_out / t_out (the caller's static N_b / N_d maxima), per_batch (views per render-loop iteration),
     mode and render_options (the renderer's static settings).
     """

@@ -9,7 +9,8 @@ import trimesh
 from conftest import write_mesh
 from magijax.actions import drone_grid
 from magijax.cli import main
-from magijax.explore import compiled_programs, explore, explore_batch
+from magijax.config import resolve
+from magijax.explore import compiled_programs, explore, explore_batch, looks_first
 from magijax.gaussians import Gaussians
 from magijax.metrics import CoverageTracker, surface_samples
 from magijax.policies import frontier_action, random_action
@@ -71,6 +72,7 @@ def test_looking_before_moving_keeps_every_move_clear_of_space_never_seen():
 
     def probe(t, setups, agents, tasks):
         a = jax.device_get(jax.tree_util.tree_map(lambda x: x[0], agents))
+        assert bool(jax.device_get(tasks.look_first)[0])  # the rule is on for the drone in this indoor scene
         log.append((bool(a.moving), np.asarray(a.move, np.float64), np.asarray(a.belief.map.seen_at) == 0,
                     np.asarray(a.gaussians.means, np.float64), float(jax.device_get(tasks.safety)[0])))
 
@@ -92,6 +94,35 @@ def test_looking_before_moving_keeps_every_move_clear_of_space_never_seen():
     never = explore_batch([dict(spec, look_first="never")], 8, "tiny")[0]
     assert never.config["look_first"] == "never"
     assert {k: f._cache_size() for k, f in compiled_programs().items()} == traces
+    # where the rule applies: the drone indoors by default, never the wheeled robot unless "always"
+    indoor, outdoor = load_scene("vizdoom_my_way_home"), load_scene("castle_60m")
+    rule = [looks_first(resolve("tiny", look_first=lf, agent=ag), sc) for lf in ("indoor", "always", "never")
+            for ag in ("drone", "wheeled") for sc in (indoor, outdoor)]
+    assert rule == [True, False, False, False, True, True, True, True] + [False] * 4
+
+
+def test_random_and_frontier_treat_blocking_proxies_as_obstacles():
+    """`random_action` / `frontier_action` with ``blocking``: a transparent wall of blocking proxies across +x
+    makes +x invalid for both, exactly like the same wall made opaque."""
+    space = drone_grid([-8.0, -8.0, 0.0], [8.0, 8.0, 4.0], shape=(4, 4, 2))
+    yz = np.stack(np.meshgrid(np.arange(-8, 8.01, 0.5), np.arange(0, 4.01, 0.5), indexing="ij"), -1).reshape(-1, 2)
+    wall = np.concatenate([np.zeros((len(yz), 1)), yz], 1).astype(np.float32)
+    pose = space.state((1, 1, 0, 2, 0))  # x = -2: +x crosses the wall
+    clear = Gaussians.from_proxies(wall, np.full(len(wall), 0.15, np.float32), radii=np.full(len(wall), 0.3, np.float32))
+    block = np.ones(len(wall), bool)
+    only_x = np.zeros(10, bool)
+    only_x[0] = True  # of the moves, only +x is allowed by `allowed`
+    for k in range(5):
+        key = jax.random.PRNGKey(k)
+        assert int(random_action(space, pose, clear, 0.5, key, allowed=only_x)) == 0
+        assert int(random_action(space, pose, clear, 0.5, key, allowed=only_x, blocking=block)) == -1
+    n = len(wall)
+    free = np.zeros(n, np.int32)
+    args = (space, pose, clear, 0.5, jnp.asarray(wall), jnp.asarray(free), jnp.asarray(free),
+            jnp.zeros((n, 1), jnp.int32), jnp.int32(-1), jnp.zeros(n, bool), jax.random.PRNGKey(0))
+    a, _, _ = frontier_action(*args, allowed=only_x)
+    b, _, _ = frontier_action(*args, allowed=only_x, blocking=block)
+    assert int(a) == 0 and int(b) == -1
 
 
 def test_cli_episode_outputs_and_coverage_from_reconstruction(tmp_path):
