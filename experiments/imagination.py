@@ -51,7 +51,7 @@ from magijax.explore import explore_batch
 from magijax.gain import coverage_gain, hidden_from
 from magijax.grid import write_atomic
 from magijax.imagine import with_surface
-from magijax.occupancy.mapping import carving_probability
+from magijax.occupancy.mapping import carving_probability, evidence_class
 from magijax.scene import SPLITS, load_scene
 from magijax.sensor import backproject_each, capture_depth, segment_hits_mesh
 from magijax.splat import DEFAULT_MODE, render
@@ -62,7 +62,7 @@ from magijax.version import code_version
 ROOT = Path(__file__).resolve().parents[1]
 STALL_SHARE = 0.01     # a plan worth less than this share of the first plan ...
 STALL_COVERAGE = 0.9   # ... while coverage is below this is a stall step
-STATES = ("never_seen", "no_evidence", "carved_free", "surface")
+STATES = ("never_seen", "no_evidence", "carved_free", "surface")  # `mapping.EVIDENCE_CLASSES` (keys of the results)
 
 
 def _row(tree, i):
@@ -171,8 +171,7 @@ class Probe:
             self.trees[("truth", id(s))] = mesh_occupancy(s.scene)(means.astype(np.float64))
         truth = np.asarray(self.trees[("truth", id(s))], bool)
         m = a.belief.map
-        seen, n_free, n_surf = (np.asarray(x) for x in (m.seen_at, m.n_free, m.n_surface))
-        state = np.where(seen == 0, 0, np.where(n_surf > 0, 3, np.where(n_free > 0, 2, 1)))
+        state = np.asarray(evidence_class(m.seen_at, m.n_free, m.n_surface))
         answers = {"carving": np.asarray(carving_probability(m.n_free, m.n_surface))}
         backend = s.statics.rules.backend
         if backend is not None and backend.name == "learned":
@@ -199,8 +198,7 @@ class Probe:
             self.trees[id(s)] = cKDTree(means)
         _, j = self.trees[id(s)].query(s.tracker.samples[todo], k=1)
         m = a.belief.map
-        seen, n_free, n_surf = (np.asarray(x)[j] for x in (m.seen_at, m.n_free, m.n_surface))
-        state = np.where(seen == 0, 0, np.where(n_surf > 0, 3, np.where(n_free > 0, 2, 1)))
+        state = np.asarray(evidence_class(m.seen_at, m.n_free, m.n_surface))[j]
         op, nov = np.asarray(a.gaussians.opacity)[j], np.asarray(a.gaussians.novelty)[j]
         out = {"uncovered": int(len(todo))}
         for k, name in enumerate(STATES):

@@ -193,6 +193,18 @@ def carving_evidence(n_free, n_surface, rule: str = "surface_wins") -> tuple[jax
     return free, surf, ~(free | surf)
 
 
+EVIDENCE_CLASSES = ("never_seen", "occluded", "carved_free", "surface")
+
+
+def evidence_class(seen_at, n_free, n_surface, rule: str = "surface_wins") -> jax.Array:
+    """``[N]`` int32 index into `EVIDENCE_CLASSES` of what the map knows of each proxy: 0 never inside a view
+    frustum (``seen_at == 0``), 1 occluded (inside one, no carving evidence), 2 carved free, 3 seen as surface
+    (`carving_evidence`'s classes, split by ``seen_at``)."""
+    free, surf, _ = carving_evidence(n_free, n_surface, rule)
+    seen = jnp.asarray(seen_at) > 0
+    return jnp.where(~seen, 0, jnp.where(surf, 3, jnp.where(free, 2, 1))).astype(jnp.int32)
+
+
 def carving_probability(n_free, n_surface, rule: str = "surface_wins") -> jax.Array:
     """``[N]`` occupancy from carving counts: observed surface 1, carved free 0, never observed 0.5
     (`carving_evidence` classes)."""

@@ -34,7 +34,7 @@ from flax import nnx
 
 from ..version import code_version
 from . import features as F
-from .mapping import MapState, carving_labels, carving_probability, model_inputs
+from .mapping import EVIDENCE_CLASSES, MapState, carving_labels, carving_probability, evidence_class, model_inputs
 from .model import OccupancyConfig, predict_logits
 
 BCE_EPS = 1e-4  # probabilities are clipped to [eps, 1 - eps] in reported BCE (carving predicts hard 0 / 1)
@@ -223,18 +223,18 @@ def calibrated_carving(data: dict, idx=None, rule: str = "surface_wins") -> np.n
     return out
 
 
-QUERY_CLASSES = ("never_seen", "occluded", "carved_free", "surface")
+QUERY_CLASSES = EVIDENCE_CLASSES
 
 
 def query_classes(data: dict, idx) -> dict:
-    """Masks of the queries by what the map knows of them (as `carving_evidence` with ``surface_wins``):
-    ``never_seen`` (never inside a view frustum), ``occluded`` (inside one, no ray evidence), ``carved_free``,
-    ``surface``. Empty when the data carry no ``seen`` (caches written before it was stored)."""
+    """Masks of the queries by what the map knows of them (`mapping.evidence_class`): ``never_seen`` (never
+    inside a view frustum), ``occluded`` (inside one, no ray evidence), ``carved_free``, ``surface``. Empty
+    when the data carry no ``seen`` (caches written before it was stored)."""
     if "seen" not in data:
         return {}
     seen, n_free, n_surf = (np.asarray(data[k])[idx] for k in ("seen", "n_free", "n_surface"))
-    return {"never_seen": ~seen, "occluded": seen & (n_free == 0) & (n_surf == 0),
-            "carved_free": seen & (n_free > 0) & (n_surf == 0), "surface": seen & (n_surf > 0)}
+    cls = np.asarray(evidence_class(seen, n_free.astype(np.int32), n_surf.astype(np.int32)))
+    return {name: cls == k for k, name in enumerate(QUERY_CLASSES)}
 
 
 def evaluate(graphdef, params, cfg: OccupancyConfig, data: dict, idx=None, geometry_only: bool = False) -> dict:
