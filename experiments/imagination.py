@@ -104,6 +104,7 @@ class Probe:
         self.diagnose_every = diagnose_every
         self.fns: dict = {}
         self.trees: dict = {}
+        self.truth: dict = {}  # per episode: the true occupancy of its proxies
         self.prev = [None] * n
 
     def __call__(self, t, setups, agents, tasks):
@@ -167,9 +168,9 @@ class Probe:
         the agent's own model (its online-trained weights) queried for every proxy, never-seen ones too;
         "carving": `carving_probability` (0 / 1 / 0.5)."""
         means = np.asarray(a.gaussians.means)
-        if ("truth", id(s)) not in self.trees:
-            self.trees[("truth", id(s))] = mesh_occupancy(s.scene)(means.astype(np.float64))
-        truth = np.asarray(self.trees[("truth", id(s))], bool)
+        if id(s) not in self.truth:
+            self.truth[id(s)] = np.asarray(mesh_occupancy(s.scene)(means.astype(np.float64)), bool)
+        truth = self.truth[id(s)]
         m = a.belief.map
         state = np.asarray(evidence_class(m.seen_at, m.n_free, m.n_surface))
         answers = {"carving": np.asarray(carving_probability(m.n_free, m.n_surface))}
