@@ -6,7 +6,9 @@ Builds the map of ``--views`` random views of castle_60m (64 x 112 depth, 512 po
 loop's `update_map`), draws ``--proxies`` uniform proxies in the scene box, and times (after compilation,
 median of ``--repeats``) the jitted `learned` query, the `carving` query, one `update_map`, and one online
 training step. Prints a table and writes ``docs/occupancy_speed.json``; timings on a shared CPU are noisy,
-so the load average is recorded beside them.
+so the load average is recorded beside them. With more than one host device (the CPU split one device per
+core, as the CLI splits it) the learned query is timed a second time with its chunks shared out over the
+devices (`OccupancyBackend.share_axis`, as an episode alone runs it) and compared with the first.
 """
 
 from __future__ import annotations
@@ -45,7 +47,13 @@ def main(argv=None) -> dict:
     ap.add_argument("--views", type=int, default=32)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out", default=str(ROOT / "docs" / "occupancy_speed.json"))
+    ap.add_argument("--host-devices", type=int, default=None,
+                    help="JAX CPU devices (config.use_host_devices; default: one per core, as the CLI); with "
+                         "more than one, the learned query is also timed with its chunks shared over them")
     args = ap.parse_args(argv)
+    from magijax.config import use_host_devices
+
+    use_host_devices(args.host_devices)  # before JAX starts its CPU backend
 
     from magijax.camera import Camera
     from magijax.occupancy import data as D
@@ -84,6 +92,21 @@ def main(argv=None) -> dict:
     t_update, _ = timeit(lambda: upd(state, cam, c2w[0], depth[0], proxies, tol, DEFAULT_MAX_RANGE_FRACTION * scene.scale),
                          args.repeats)
     t_online, c_online = timeit(lambda: online(params, opt_state, state, proxies, jax.random.PRNGKey(0)), args.repeats)
+    devices = jax.local_devices()
+    shared = {}
+    if len(devices) > 1:  # the chunks shared out over the host devices, as an episode alone runs the query
+        import dataclasses
+
+        rep = jax.sharding.PartitionSpec()
+        split = dataclasses.replace(learned, share_axis="views")
+        q_shared = jax.jit(jax.shard_map(lambda p, s, q: split.query(p, s, q),
+                                         mesh=jax.sharding.Mesh(np.array(devices), ("views",)),
+                                         in_specs=rep, out_specs=rep, check_vma=False))
+        t_shared, _ = timeit(lambda: q_shared(params, state, proxies), args.repeats)
+        diff = float(np.max(np.abs(np.asarray(q_shared(params, state, proxies))
+                                   - np.asarray(q_learned(params, state, proxies)))))
+        shared = {"host_devices": len(devices), "learned_query_shared_s": round(t_shared, 3),
+                  "learned_shared_points_per_s": round(args.proxies / t_shared), "shared_max_abs_diff": diff}
     load1 = os.getloadavg()
     res = {"machine": f"{platform.machine()} {os.cpu_count()} CPUs (shared)", "jax": jax.__version__,
            "device": str(jax.devices()[0]), "preset": learned.cfg.name, "proxies": args.proxies,
@@ -91,7 +114,7 @@ def main(argv=None) -> dict:
            "learned_query_s": round(t_learned, 3), "learned_points_per_s": round(args.proxies / t_learned),
            "learned_compile_s": round(c_learned, 1), "carving_query_s": round(t_carving, 5),
            "update_map_s": round(t_update, 4), "online_step_1024_s": round(t_online, 3),
-           "online_compile_s": round(c_online, 1),
+           "online_compile_s": round(c_online, 1), **shared,
            "load_average_before": [round(x, 2) for x in load0], "load_average_after": [round(x, 2) for x in load1]}
     print(json.dumps(res, indent=1))
     out = Path(args.out)

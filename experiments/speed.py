@@ -12,6 +12,9 @@ scene, each looking at a random point of the scene box. Vertical FoV 60 deg. d_t
 Rows, all measured in this one run on the same machine (best of --repeats, after a warm-up call):
 - single: one jitted render + gain call per view, a Python loop over the poses, ms per view;
 - vmap: one jitted call for all poses (`jax.vmap` over c2w), ms per view (total / poses);
+- vmap, poses over D devices: the same with the poses split over the D host devices (`jax.shard_map`; the
+  CPU is split into one device per core as the CLI splits it, `--host-devices`), each device's share
+  vmapped: both cores at work;
 - straightforward: the same fragments (same projection, same windows, same capacity), but composited the
   obvious way: one jitted call per view that sorts all fragments by (pixel, depth) with `lax.sort` and
   runs a segmented associative scan; its output is checked against `exact`. Its static fragment capacity
@@ -177,7 +180,16 @@ def bench_render(args) -> list[dict]:
                 batched = jax.jit(lambda c: jax.lax.map(jax.vmap(gain_one), c.reshape((-1, chunk, 4, 4))))
                 t_single = per_view_single(one, c2w_all, args.repeats, single_views)
                 t_vmap = 1e3 * best_time(lambda: batched(c2w_all), args.repeats) / args.poses
-                results[mode] = (t_single, t_vmap)
+                results[mode] = [("single", t_single), ("vmap" if chunk == args.poses else f"vmap/{chunk}", t_vmap)]
+                devices = jax.local_devices()
+                if len(devices) > 1 and not big and args.poses % len(devices) == 0:
+                    # the poses split over the host devices (one per core), each device's share vmapped
+                    spec = jax.sharding.PartitionSpec("poses")
+                    mesh = jax.sharding.Mesh(np.array(devices), ("poses",))
+                    shared = jax.jit(jax.shard_map(jax.vmap(gain_one), mesh=mesh, in_specs=spec, out_specs=spec))
+                    c2w_shared = jax.device_put(c2w_all, jax.sharding.NamedSharding(mesh, spec))
+                    t_shared = 1e3 * best_time(lambda: shared(c2w_shared), args.repeats) / args.poses
+                    results[mode].append((f"vmap, poses over {len(devices)} devices", t_shared))
             t_base = None
             if args.baseline:
                 # the baseline gets the smallest capacity that still renders every view whole (its cost
@@ -190,10 +202,9 @@ def bench_render(args) -> list[dict]:
                 mine = jax.jit(lambda c: straightforward_render(g, cam, c, tight))
                 diff = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(ref(c2w_all[0]), mine(c2w_all[0])))
                 print(f"  straightforward vs exact, view 0: max abs difference {diff:.2e}")
-            for mode, (t_single, t_vmap) in results.items():
-                for how, t in (("single", t_single), ("vmap", t_vmap)):
+            for mode, timings in results.items():
+                for how_s, t in timings:
                     ratio = t_base / t if t_base else float("nan")
-                    how_s = how if how == "single" or chunk == args.poses else f"vmap/{chunk}"
                     print(f"  {mode:6s} {how_s:9s} {t:9.3f} ms/view   straightforward/this = {ratio:7.1f}x"
                           f"   load {load():.2f}")
                     rows.append(dict(n=n, opaque=int(np.sum(np.asarray(g.opacity) > 0)), height=h, width=w,
@@ -283,7 +294,13 @@ def main():
     ap.add_argument("--accuracy-bins", default="8,16,32", help="fast-mode bins (accuracy section)")
     ap.add_argument("--no-baseline", dest="baseline", action="store_false")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--host-devices", type=int, default=None,
+                    help="JAX CPU devices (config.use_host_devices; default: one per core, as the CLI); with "
+                         "more than one, a row with the poses split over them")
     args = ap.parse_args()
+    from magijax.config import use_host_devices
+
+    use_host_devices(args.host_devices)  # before JAX starts its CPU backend
     if args.quick:
         args.sizes, args.res, args.poses, args.repeats = "20000", "64x112", 20, 2
     args.sizes = [int(s) for s in args.sizes.split(",")]

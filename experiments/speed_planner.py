@@ -12,6 +12,10 @@ renderer sees a realistic mix. d_th = S / 2, tolerance = 0.01 S, safety radius =
 Rows, all measured in this one run on the same machine:
 - compiled: `jax.jit(make_plan_step(config))`: compile time (trace + lower + XLA compile) and latency
   (best and median of `--repeats` calls after a warm-up);
+- compiled, views shared out: the same plan step with ``view_axis`` inside `jax.shard_map` over every host
+  device (the CPU split one device per core, `config.use_host_devices`, as the CLI and an episode alone
+  run it: each search step's views are rendered by the devices in turn and gathered); its beams are checked
+  against the one-device plan's. Only with more than one host device;
 - python loops: the authors' structure, one Python loop over steps, beams and actions, one call of the
   jitted renderer + gain per valid candidate, a host-side sort, one jitted `mark_observed` per kept beam
   (all its small jitted pieces compiled before timing). Its plan is checked against the compiled one.
@@ -132,18 +136,29 @@ def bench_planner(args) -> list[dict]:
           f"{cam.height} x {cam.width}, N_b = {n_beams}, N_d = {horizon}, mode {mode}, "
           f"A = {space.n_actions}, start {scene.start_indices[a['start']].tolist()}")
     rows, plans = [], {}
-    for name, cache in (("compiled plan_step, view cache (default)", True),
-                        ("compiled plan_step, view_cache=False", False)):
+    variants = [("compiled plan_step, view cache (default)", True, False),
+                ("compiled plan_step, view_cache=False", False, False)]
+    devices = jax.local_devices()
+    if len(devices) > 1:
+        variants.append((f"compiled plan_step, view cache, views shared over {len(devices)} host devices", True,
+                         True))
+    for name, cache, shared in variants:
         config = PlannerConfig(cam=cam, space=space, d_th=d_th, tolerance=tol, safety_radius=safety,
-                               max_beams=n_beams, max_horizon=horizon, mode=mode, view_cache=cache)
+                               max_beams=n_beams, max_horizon=horizon, mode=mode, view_cache=cache,
+                               view_axis="views" if shared else None)
         state = PlanState.create(config, g, start)
+        fn = make_plan_step(config)
+        if shared:
+            rep = jax.sharding.PartitionSpec()
+            fn = jax.shard_map(fn, mesh=jax.sharding.Mesh(np.array(devices), ("views",)), in_specs=rep,
+                               out_specs=rep, check_vma=False)
         l0 = load()
         t = time.perf_counter()
-        compiled = jax.jit(make_plan_step(config)).lower(state).compile()
+        compiled = jax.jit(fn).lower(state).compile()
         compile_s = time.perf_counter() - t
         plan = jax.block_until_ready(compiled(state))  # warm-up
         best, med, cpu = timed(lambda: jax.block_until_ready(compiled(state)), a["planner_repeats"])
-        plans[cache] = plan
+        plans[name] = plan
         rows.append(dict(search=name, compile_s=compile_s, best_s=best, median_s=med, cpu_s=cpu,
                          views=int(plan.n_views), load=f"{l0} / {load()}"))
 
@@ -168,14 +183,19 @@ def bench_planner(args) -> list[dict]:
         print(f"| {r['search']} | {comp} | {r['best_s']:.2f} | {r['median_s']:.2f} | {r['cpu_s']:.2f} | "
               f"{r['views']} | {r['load']} |")
     print()
-    for r in rows[:2]:
-        r["ratio_wall"], r["ratio_cpu"] = rows[2]["best_s"] / r["best_s"], rows[2]["cpu_s"] / r["cpu_s"]
+    for r in rows[:-1]:
+        r["ratio_wall"], r["ratio_cpu"] = rows[-1]["best_s"] / r["best_s"], rows[-1]["cpu_s"] / r["cpu_s"]
         print(f"ratio python-loop / {r['search']}: {r['ratio_wall']:.2f}x wall, {r['ratio_cpu']:.2f}x CPU")
-    for cache, plan in plans.items():
+    for name, plan in plans.items():
         same = list(np.asarray(plan.actions)) == loop_actions
-        print(f"same plan as the loops (view_cache={cache}): {same}  (value {float(plan.value):.3f} vs "
-              f"{loop_value:.3f})")
-    print(f"plan actions: {np.asarray(plans[True].actions).tolist()}")
+        print(f"same plan as the loops ({name}): {same}  (value {float(plan.value):.3f} vs {loop_value:.3f})")
+    first = plans[variants[0][0]]
+    for name, plan in list(plans.items())[1:]:
+        if "shared" in name:  # another device count compiles another program: gains may differ in the last bit
+            same = np.array_equal(np.asarray(first.beam_actions), np.asarray(plan.beam_actions))
+            diff = float(np.max(np.abs(np.asarray(first.beam_gains) - np.asarray(plan.beam_gains))))
+            print(f"same beams as the one-device plan ({name}): {same}; largest gain difference {diff:.2g}")
+    print(f"plan actions: {np.asarray(first.actions).tolist()}")
     for r in rows:
         r.update(section="planner", device=f"{dev.platform} {dev.device_kind}")
     return rows
@@ -193,7 +213,13 @@ def main():
     ap.add_argument("--loop-repeats", type=int, default=PLANNER_DEFAULTS["loop_repeats"])
     ap.add_argument("--mode", default=None, help="renderer mode (default: render's default)")
     ap.add_argument("--start", type=int, default=0, help="index of the scene start pose")
-    bench_planner(ap.parse_args())
+    ap.add_argument("--host-devices", type=int, default=None,
+                    help="JAX CPU devices (config.use_host_devices; default: one per core, as the CLI)")
+    args = ap.parse_args()
+    from magijax.config import use_host_devices
+
+    use_host_devices(args.host_devices)  # before JAX starts its CPU backend
+    bench_planner(args)
 
 
 if __name__ == "__main__":

@@ -19,6 +19,12 @@ those states, each part jitted on its own (median of ``--repeats`` calls, averag
 - the device call of the whole step (`explore._step`, one compiled program) on the same states, so that
   the parts can be checked against it (parts run apart lose the fusion across them).
 
+The CPU is split into host devices as the CLI splits it (`config.use_host_devices`: one per core, or
+``--host-devices``), so an episode alone shares its renders and query chunks out over them
+(`explore.view_lanes`); the parts that do so (refresh, query, search) are timed the same way, on the
+episode's own mesh. The search is timed on what the step searches: the proxies and the surface Gaussians
+(`imagine.with_surface`), with the look-before-moving mask.
+
 It only uses functions whose interface is older than this script, so it can time an older checkout too
 (``PYTHONPATH=<checkout> python experiments/step_profile.py --label before``) and ``--table`` puts two runs
 side by side. The 1-minute load average is recorded, because the machine may be shared.
@@ -48,7 +54,7 @@ PARTS = [  # (key, what, host or device)
     ("online_step", "online training step (512 samples)", "device"),
     ("query", "occupancy query of the budget (2048 proxies)", "device"),
     ("refresh", "imagined-map refresh (training + query + rules)", "device"),
-    ("search", "beam search N_b = N_d = 10", "device"),
+    ("search", "beam search N_b = N_d = 10 (proxies + surface Gaussians)", "device"),
     ("device_step", "the whole device call (explore._step)", "device"),
 ]
 
@@ -65,6 +71,8 @@ def median_time(fn, repeats: int) -> float:
 
 def run(args) -> dict:
     import importlib
+
+    from jax.sharding import PartitionSpec
 
     E = importlib.import_module("magijax.explore")  # the module (the package exports the function)
     from magijax import imagine
@@ -106,11 +114,19 @@ def run(args) -> dict:
            "host_mean_s": float(np.mean(ep.step_s[steps] - ep.plan_s[steps])),
            "load_episode": load_episode, "states": at, "parts": {}}
     cfg = resolve("cpu")
+    out["host_devices"] = jax.local_device_count()
     cam_s = E.Camera.from_fov(cfg.sensor_height, cfg.sensor_width, cfg.fov_y_deg)
     tracker0 = E.CoverageTracker.for_scene(scene, n=cfg.n_samples, seed=0)
     parts = {k: [] for k, _, _ in PARTS}
     for t in at:
         st, mesh, decide, agents, tasks, c2w, depth, bumped = kept[t]
+        shared = getattr(st, "view_axis", None) is not None
+
+        def on_mesh(fn):  # the episode's mesh when it shares its loops out (every device gets the same input)
+            if not shared:
+                return jax.jit(fn)
+            return jax.jit(jax.shard_map(fn, mesh=mesh, in_specs=PartitionSpec(), out_specs=PartitionSpec(),
+                                         check_vma=False))
         agent = jax.tree_util.tree_map(lambda x: jnp.asarray(x[0]), agents)
         task = jax.tree_util.tree_map(lambda x: jnp.asarray(x[0]), tasks)
         pose = np.asarray(c2w[0])
@@ -137,27 +153,35 @@ def run(args) -> dict:
                                                st.cam, jnp.asarray(pose), d_p, task.tolerance))
         parts["mark_observed"].append(median_time(lambda: mark(g), args.repeats))
         key = jax.random.PRNGKey(t)
-        refresh = jax.jit(lambda g, b, k: imagine.refresh(st.rules, g, b, k))
+        refresh = on_mesh(lambda g, b, k: imagine.refresh(st.rules, g, b, k))
         parts["refresh"].append(median_time(lambda: refresh(g, belief, key), args.repeats))
         no_train = dataclasses.replace(st.rules, online_lr=0.0)
-        refresh0 = jax.jit(lambda g, b, k: imagine.refresh(no_train, g, b.replace(opt_state=None), k))
+        refresh0 = on_mesh(lambda g, b, k: imagine.refresh(no_train, g, b.replace(opt_state=None), k))
         t_query_rules = median_time(lambda: refresh0(g, belief, key), args.repeats)
         parts["online_step"].append(parts["refresh"][-1] - t_query_rules)
         backend = st.rules.backend
         rows = jnp.arange(min(st.rules.budget or g.means.shape[0], g.means.shape[0]), dtype=jnp.int32)
-        query = jax.jit(lambda p, m: backend.query_rows(p, m, g.means, rows))
+        query = on_mesh(lambda p, m: backend.query_rows(p, m, g.means, rows))
         parts["query"].append(median_time(lambda: query(belief.params, belief.map), args.repeats))
+        extra = {"view_axis": st.view_axis} if shared else {}
         config = PlannerConfig(cam=st.cam, space=task.space, d_th=task.d_th, tolerance=task.tolerance,
                                safety_radius=task.safety, max_beams=st.max_beams, max_horizon=st.max_horizon,
-                               mode=st.mode)
-        g_ref, _ = refresh(g, belief, key)
-        state = PlanState.create(config, g_ref, agent.pose, n_beams=task.n_beams, horizon=task.horizon,
-                                 refused=agent.refused, flown=agent.flown)
-        search = jax.jit(make_plan_step(config))
+                               mode=st.mode, **extra)
+        g_ref, b_ref = refresh(g, belief, key)
+        drawn, block = g_ref, None
+        if hasattr(imagine, "with_surface"):  # what the step's search draws (older checkouts: the proxies)
+            drawn = imagine.with_surface(st.rules, g_ref, b_ref.map)
+            if hasattr(E, "blocking"):
+                block = E.blocking(agent, task)
+                block = jnp.concatenate([block, jnp.zeros(drawn.opacity.shape[0] - block.shape[0], bool)])
+        kw = {"blocking": block} if block is not None else {}
+        state = PlanState.create(config, drawn, agent.pose, n_beams=task.n_beams, horizon=task.horizon,
+                                 refused=agent.refused, flown=agent.flown, **kw)
+        search = on_mesh(make_plan_step(config))
         parts["search"].append(median_time(lambda: search(state), args.repeats))
         plan = search(state)
         out.setdefault("search_views", []).append(int(plan.n_views))
-        stats = jax.vmap(lambda c: render_stats(g_ref, st.cam, c))(jnp.asarray(plan.c2w))
+        stats = jax.vmap(lambda c: render_stats(drawn, st.cam, c))(jnp.asarray(plan.c2w))
         out.setdefault("cells_per_view", []).append(float(np.mean(np.asarray(stats.blocks) * 16)))
 
         def device_step():  # the agents' buffers are donated: a fresh device copy per call
@@ -189,6 +213,8 @@ def table(runs: list[dict]) -> str:
     lines.append("| views rendered per search / cells per planned view | state | " + " | ".join(
         f"{np.mean(r['search_views']):.0f} / {np.mean(r['cells_per_view']) / 1e3:.0f}k" for r in runs) + " |"
         + (" |" if len(runs) > 1 else ""))
+    lines.append("| host devices (JAX CPU devices) | state | " + " | ".join(
+        str(r.get("host_devices", 1)) for r in runs) + " |" + (" |" if len(runs) > 1 else ""))
     lines.append("| final coverage / AUC | episode | " + " | ".join(
         f"{r['final_coverage']:.3f} / {r['auc']:.3f}" for r in runs) + " |" + (" |" if len(runs) > 1 else ""))
     return "\n".join(lines)
@@ -204,10 +230,15 @@ def main(argv=None):
     ap.add_argument("--label", default="this checkout")
     ap.add_argument("--json", default=None, help="write the result here")
     ap.add_argument("--table", nargs="+", default=None, metavar="JSON", help="print the table of earlier runs")
+    ap.add_argument("--host-devices", type=int, default=None,
+                    help="JAX CPU devices (config.use_host_devices; default: one per core, as the CLI)")
     args = ap.parse_args(argv)
     if args.table:
         print(table([json.loads(open(p).read()) for p in args.table]))
         return
+    from magijax.config import use_host_devices
+
+    use_host_devices(args.host_devices)  # before JAX starts its CPU backend
     args.at = [int(x) for x in args.at.split(",") if x]
     if any(not 0 < t < args.steps for t in args.at):
         ap.error(f"--at steps must lie in (0, {args.steps})")

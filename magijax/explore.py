@@ -59,6 +59,7 @@ REFUSED_MEMORY = 256  # refused moves remembered per episode (a ring)
 FLOWN_MEMORY = 256  # distinct flown moves remembered per episode (a ring)
 CAMERA_HISTORY = 1024  # camera slots of the map
 BATCH_AXIS = "batch"  # the mesh axis episodes are sharded over
+VIEW_AXIS = "views"   # the mesh axis whose devices share out one episode's renders (`view_lanes`)
 
 
 @dataclasses.dataclass
@@ -189,7 +190,7 @@ def batch_key(policy: str, config: dict) -> tuple:
 class _Statics:
     """What the compiled step is specialised on (hashable): the decision kind ("plan" for magician and
     greedy, "random", "frontier"), planning camera, imagined-map rules, static search sizes (the batch's
-    N_b / N_d maxima), renderer mode."""
+    N_b / N_d maxima), renderer mode, and the mesh axis the search shares its renders over (None: none)."""
 
     kind: str
     cam: Camera
@@ -197,6 +198,7 @@ class _Statics:
     max_beams: int
     max_horizon: int
     mode: str | None
+    view_axis: str | None = None
 
 
 def _settle(agent: Agent, bumped) -> Agent:
@@ -237,7 +239,7 @@ def plan(st: _Statics, agent: Agent, task: Task, key):
     episode's run-time N_b / N_d: (agent with the refreshed map, `planner.Plan`)."""
     config = PlannerConfig(cam=st.cam, space=task.space, d_th=task.d_th, tolerance=task.tolerance,
                            safety_radius=task.safety, max_beams=st.max_beams, max_horizon=st.max_horizon,
-                           mode=st.mode)
+                           mode=st.mode, view_axis=st.view_axis)
     state = PlanState.create(config, agent.gaussians, agent.pose, n_beams=task.n_beams, horizon=task.horizon,
                              refused=agent.refused, flown=agent.flown, blocking=blocking(agent, task))
     state, belief, p = make_plan_step(config, st.rules)(state, agent.belief, key)
@@ -303,7 +305,8 @@ def _batch_step(st: _Statics, mesh, decide, agents: Agent, tasks: Task, c2w, dep
     """One device call for the whole batch: the episodes of each device's shard one after another inside the
     program (`lax.map`: bit-identical to one episode alone on a CPU, where a `vmap` over episodes is neither
     exact nor faster; docs/notes/2026-12-16-batching-probe.md), the shards in parallel over the 'batch'
-    mesh axis (`jax.shard_map`)."""
+    mesh axis (`jax.shard_map`). Over the 'views' axis (`view_lanes`) the step runs replicated, and the
+    search shares out its renders among that axis' devices (`planner.map_compacted`)."""
 
     def local(decide, agents, tasks, c2w, depth, bumped):
         return jax.lax.map(lambda x: _episode_step(st, decide, *x), (agents, tasks, c2w, depth, bumped))
@@ -457,6 +460,21 @@ def batch_mesh(devices=None) -> jax.sharding.Mesh:
     return jax.sharding.Mesh(np.array(devices), (BATCH_AXIS,))
 
 
+def view_lanes(b: int, n_devices: int) -> int:
+    """Devices that share out the renders of each episode of a batch of ``b`` on ``n_devices``: the largest
+    divisor of ``n_devices`` not above ``n_devices // b`` (1 once ``b >= n_devices``). So an episode alone
+    uses every core of a CPU split into host devices, and a batch keeps one episode's search per device."""
+    cap = max(1, n_devices // max(int(b), 1))
+    return max(d for d in range(1, cap + 1) if n_devices % d == 0)
+
+
+def episode_mesh(devices, b: int) -> jax.sharding.Mesh:
+    """The ('batch', 'views') mesh of a batch of ``b`` episodes over ``devices`` (`view_lanes`)."""
+    devices = list(np.asarray(devices).flat)
+    lanes = view_lanes(b, len(devices))
+    return jax.sharding.Mesh(np.array(devices).reshape(-1, lanes), (BATCH_AXIS, VIEW_AXIS))
+
+
 def padded_size(b: int, n_devices: int) -> int:
     """Episodes a batch of ``b`` runs as: a multiple of the device count, at least two per device (a
     one-trip loop lets XLA inline the episode step and compile it differently, changing last bits)."""
@@ -484,9 +502,15 @@ def _run_group(setups: list[_Setup], steps: int, mesh, keep_frames: bool, bar,
     t_wall = time.perf_counter()
     b = len(setups)
     floor = (1, 1) if max_sizes is None or setups[0].statics.kind != "plan" else tuple(int(x) for x in max_sizes)
+    mesh = episode_mesh(mesh.devices, b)
+    lanes = mesh.shape[VIEW_AXIS]
     st = dataclasses.replace(setups[0].statics, max_beams=max([floor[0]] + [s.statics.max_beams for s in setups]),
-                             max_horizon=max([floor[1]] + [s.statics.max_horizon for s in setups]))
-    n_pad = padded_size(b, mesh.devices.size)
+                             max_horizon=max([floor[1]] + [s.statics.max_horizon for s in setups]),
+                             view_axis=VIEW_AXIS if lanes > 1 else None)
+    if lanes > 1 and st.rules.backend is not None and st.rules.backend.name == "learned":  # the query's chunks too
+        st = dataclasses.replace(st, rules=dataclasses.replace(
+            st.rules, backend=dataclasses.replace(st.rules.backend, share_axis=VIEW_AXIS)))
+    n_pad = padded_size(b, mesh.shape[BATCH_AXIS])
     pads = [setups[0]] * (n_pad - b)
     agents = _stack([_pad_queue(s.agent, st.max_horizon) for s in setups + pads])
     tasks = _stack([s.task for s in setups] + [s.task.replace(active=jnp.zeros((), bool)) for s in pads])

@@ -61,6 +61,7 @@ from .actions import NO_ACTION, ActionSpace, DroneGrid, DronePose, Wheeled, Whee
 from .camera import Camera
 from .checks import check_gaussians
 from .gain import coverage_gain, gain_contribution, mark_observed
+from .share import axis_devices, share_out
 from .splat import DEFAULT_MODE, render
 
 __all__ = ["NO_ACTION", "Plan", "PlannerConfig", "PlanState", "beam_search", "make_plan_step"]
@@ -112,7 +113,8 @@ class Problem:
     (or None), blocking ``[N]`` bool (Gaussians that are obstacles whatever their opacity, or None),
     n_beams / horizon (int32, run-time N_b / N_d). Static: max_beams (beam slots, >= 2),
     n_out / t_out (the caller's static N_b / N_d maxima), per_batch (views per render-loop iteration),
-    mode and render_options (the renderer's static settings).
+    mode and render_options (the renderer's static settings), view_axis (a `jax.shard_map` axis the search
+    runs replicated over, whose devices share out the renders: `map_compacted`; None: one device).
     """
 
     g: Any
@@ -133,6 +135,7 @@ class Problem:
     per_batch: int = struct.field(pytree_node=False, default=1)
     mode: str = struct.field(pytree_node=False, default=DEFAULT_MODE)
     render_options: tuple = struct.field(pytree_node=False, default=())
+    view_axis: str | None = struct.field(pytree_node=False, default=None)
 
     @property
     def n_actions(self) -> int:
@@ -255,33 +258,48 @@ def view_contribution(p: Problem, c2w) -> tuple[jax.Array, jax.Array]:
     return contrib, r.depth
 
 
-def map_compacted(fn, args, todo, n_todo, acc, write, per_batch: int):
+def map_compacted(fn, args, todo, n_todo, acc, write, per_batch: int, axis: str | None = None):
     """Run ``fn`` on the rows ``k`` of ``args`` flagged in ``todo [M]`` and fold each result into ``acc``
-    with ``write(acc, k [per_batch], base, out)``; ``base`` is the compacted position of the batch's first
-    row and padding lanes have ``k = M``.
+    with ``write(acc, k [L], base, out)``; ``base`` is the compacted position of ``k``'s first row and padding
+    lanes have ``k = M``.
 
     The flagged rows are compacted to the front (in index order) and done ``per_batch`` at a time in a
     loop with a run-time trip count (``n_todo`` = number flagged), so dead slots and invalid moves cost
     nothing; every iteration has the same shape for any max_beams, which keeps masked runs bit-identical
     to separate compiles (lanes of a batch do not interact).
+
+    ``axis``: the name of a `jax.shard_map` mesh axis this runs replicated over (same inputs on every device
+    of the axis). Its D devices then share out the batches (`share.share_out`: device d does batches d,
+    d + D, ..., and the results are gathered over the axis) and every device folds all results into ``acc``
+    in compacted order, so ``acc`` ends the same on every device and the same as with one device (each
+    row's ``fn`` is the same computation wherever it runs). With D = 1 it is the plain loop.
     """
     m = todo.shape[0]
     order = jnp.argsort(~todo, stable=True).astype(jnp.int32)
     order = jnp.concatenate([order, jnp.full((per_batch,), m, jnp.int32)])
     lanes = jnp.arange(per_batch, dtype=jnp.int32)
 
-    def body(i, acc):
-        base = i * per_batch
+    def batch(base):
         k = jnp.where(base + lanes < n_todo, jax.lax.dynamic_slice_in_dim(order, base, per_batch), m)
         picked = jax.tree_util.tree_map(lambda x: x[jnp.minimum(k, m - 1)], args)
         if per_batch == 1:  # no vmap at all: the unbatched render is the fastest on a CPU
             out = fn(*jax.tree_util.tree_map(lambda x: x[0], picked))
-            out = jax.tree_util.tree_map(lambda x: x[None], out)
-        else:
-            out = jax.vmap(fn)(*picked)
-        return write(acc, k, base, out)
+            return k, jax.tree_util.tree_map(lambda x: x[None], out)
+        return k, jax.vmap(fn)(*picked)
 
-    return jax.lax.fori_loop(0, (n_todo + per_batch - 1) // per_batch, body, acc)
+    n_iter = (n_todo + per_batch - 1) // per_batch
+    if axis_devices(axis) == 1:
+        def body(i, acc):
+            k, out = batch(i * per_batch)
+            return write(acc, k, i * per_batch, out)
+
+        return jax.lax.fori_loop(0, n_iter, body, acc)
+
+    out = share_out(lambda i: batch(i * per_batch)[1], n_iter, -(-m // per_batch), axis)
+    out = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), out)  # compacted order
+    pos = jnp.arange(jax.tree_util.tree_leaves(out)[0].shape[0], dtype=jnp.int32)
+    k = jnp.where(pos < n_todo, order[jnp.minimum(pos, m - 1)], m)
+    return write(acc, k, 0, out)
 
 
 def direct_gains(p: Problem, beams: BeamState, nxt, valid) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -296,7 +314,7 @@ def direct_gains(p: Problem, beams: BeamState, nxt, valid) -> tuple[jax.Array, j
 
     init = (jnp.zeros((p.n_cand,), jnp.float32), jnp.zeros((p.n_cand,) + p.hw, jnp.float32))
     gains, depth = map_compacted(lambda b, c: view_gain(p, beams.novelty[b], c), (parent_of, c2w), valid,
-                                 n_valid, init, write, p.per_batch)
+                                 n_valid, init, write, p.per_batch, p.view_axis)
     return gains, depth, n_valid
 
 
@@ -335,7 +353,8 @@ def cache_insert(p: Problem, cache: ViewCache, nxt, keys, first, n_new) -> ViewC
                 acc[2].at[rows].set(keys[jnp.minimum(k, m - 1)], mode="drop"))
 
     contrib, depth, ckeys = map_compacted(lambda c: view_contribution(p, c), (c2w,), first, n_new,
-                                          (cache.contrib, cache.depth, cache.keys), write, p.per_batch)
+                                          (cache.contrib, cache.depth, cache.keys), write, p.per_batch,
+                                          p.view_axis)
     return ViewCache(keys=ckeys, contrib=contrib, depth=depth, size=cache.size + n_new)
 
 
@@ -435,7 +454,8 @@ def search(p: Problem, start, view_cache: bool = True) -> Plan:
 
 def problem(g, cam: Camera, space: ActionSpace, n_beams, horizon, d_th, tolerance, safety_radius, *,
             max_beams: int, max_horizon: int, mode: str | None = None, render_batch: int | None = None,
-            render_options: tuple = (), first_ok=None, refused=None, flown=None, blocking=None) -> Problem:
+            render_options: tuple = (), first_ok=None, refused=None, flown=None, blocking=None,
+            view_axis: str | None = None) -> Problem:
     """The `Problem` of one search (traceable; the keyword sizes and settings are static)."""
     # At least two beam slots and two scan steps inside (the extra ones stay dead / masked): a beam axis
     # of size 1 or a scan of length 1 lets XLA simplify (inline, hoist) around the render and fuse it
@@ -452,7 +472,7 @@ def problem(g, cam: Camera, space: ActionSpace, n_beams, horizon, d_th, toleranc
                    flown=flown, blocking=blocking, n_beams=jnp.clip(jnp.asarray(n_beams, jnp.int32), 1, max_beams),
                    horizon=jnp.clip(jnp.asarray(horizon, jnp.int32), 0, max_horizon), max_beams=inner,
                    n_out=max_beams, t_out=max_horizon, per_batch=min(render_batch, inner * space.n_actions),
-                   mode=mode or DEFAULT_MODE, render_options=render_options)
+                   mode=mode or DEFAULT_MODE, render_options=render_options, view_axis=view_axis)
 
 
 def _search(g, cam, start, space, n_beams, horizon, d_th, tolerance, safety_radius, *, max_beams, max_horizon,
@@ -607,6 +627,10 @@ class PlannerConfig:
       max_beams, max_horizon: static N_b / N_d maxima; the run-time values live in `PlanState`.
       mode: renderer mode (None = `render`'s default).
       render_batch, render_options, view_cache: see `beam_search`.
+      view_axis: the name of a mesh axis the plan step runs replicated over inside `jax.shard_map` (every
+        device of the axis gets the same state): its devices share out the views of each search step and
+        gather them (`map_compacted`), so one search uses all of them. The plan is the same bit for bit as
+        on one device (tested). None (default): no such axis.
     """
 
     cam: Camera
@@ -620,6 +644,7 @@ class PlannerConfig:
     render_batch: int | None = None
     render_options: tuple = ()
     view_cache: bool = True
+    view_axis: str | None = None
 
     def __post_init__(self):
         if self.max_beams < 1 or self.max_horizon < 1:
@@ -698,7 +723,8 @@ def make_plan_step(config: PlannerConfig):
                     config.tolerance, config.safety_radius, max_beams=config.max_beams,
                     max_horizon=config.max_horizon, mode=config.mode, render_batch=config.render_batch,
                     render_options=_options(config.render_options), first_ok=state.first_ok,
-                    refused=state.refused, flown=state.flown, blocking=state.blocking)
+                    refused=state.refused, flown=state.flown, blocking=state.blocking,
+                    view_axis=config.view_axis)
         return search(p, state.pose, config.view_cache)
 
     return plan_step

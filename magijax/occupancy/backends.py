@@ -54,6 +54,8 @@ class OccupancyBackend:
     Attributes:
       name: one of `BACKENDS`.  cfg, graphdef: the network (``learned`` only).
       rule: carving conflict rule (``carving``).  chunk: queries per chunk (``learned``; None = cfg.chunk).
+      share_axis: a `jax.shard_map` mesh axis the queries run replicated over, whose devices share out the
+        chunks (``learned``; `model.predict_logits`); None: none. Set by `explore` for an episode alone.
     """
 
     name: str
@@ -61,6 +63,7 @@ class OccupancyBackend:
     graphdef: Any = None
     rule: str = "surface_wins"
     chunk: int | None = None
+    share_axis: str | None = None
 
     def __post_init__(self):
         if self.name not in BACKENDS:
@@ -80,7 +83,7 @@ class OccupancyBackend:
             raise ValueError(f"logits are defined for the learned backend only, not {self.name!r}")
         points, valid, cams, cam_valid, q, hash_points = model_inputs(map_state, queries)
         return predict_logits(self.graphdef, params, self.cfg, points, valid, cams, cam_valid, q, self.chunk,
-                              evidence, hash_points)
+                              evidence, hash_points, self.share_axis)
 
     def query_points(self, params, map_state: MapState, points) -> jax.Array:
         """``learned`` only: probabilities ``[Q]`` at any ``points: [Q, 3]`` (world), without carving evidence."""

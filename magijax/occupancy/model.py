@@ -47,6 +47,7 @@ import numpy as np
 from flax import nnx
 from flax import serialization
 
+from ..share import axis_devices, share_out
 from . import features as F
 
 CHECKPOINT_FORMAT = "magijax-occupancy-v1"
@@ -289,14 +290,16 @@ def count_params(params) -> int:
 
 
 def predict_logits(graphdef, params, cfg: OccupancyConfig, points, valid, cameras, camera_valid, queries,
-                   chunk: int | None = None, evidence=None, hash_points=None) -> jax.Array:
+                   chunk: int | None = None, evidence=None, hash_points=None, axis: str | None = None) -> jax.Array:
     """Occupancy logits ``[Q]`` of ``queries: [Q, 3]`` given one map, all in the scene-box frame;
     ``evidence: [Q, 2]`` carving counts of the queries (None: never observed); ``hash_points: [C, 3]`` the
     coordinates hashed for point sampling (default ``points``; `mapping.model_inputs` gives the world buffer).
 
     Pure and jit-able; ``params`` is a pytree (differentiable). The global feature is computed once; the
     queries go through `lax.map` in chunks of ``chunk`` (default ``cfg.chunk``) so that 50k queries fit in
-    memory on CPU (the kNN distance matrix of a chunk is ``chunk x C`` floats).
+    memory on CPU (the kNN distance matrix of a chunk is ``chunk x C`` floats). ``axis``: a `jax.shard_map`
+    mesh axis this runs replicated over; its devices then share out the chunks (`share.share_out`), with
+    the same logits.
     """
     model = nnx.merge(graphdef, params)
     points = jnp.asarray(points, jnp.float32)
@@ -322,7 +325,10 @@ def predict_logits(graphdef, params, cfg: OccupancyConfig, points, valid, camera
     if pad:
         queries = jnp.concatenate([queries, jnp.zeros((pad, 3), jnp.float32)])
         ev = jnp.concatenate([ev, jnp.zeros((pad, 2), jnp.float32)])
-    return jax.lax.map(one, (queries.reshape(n_chunks, chunk, 3), ev.reshape(n_chunks, chunk, 2))).reshape(-1)[:n]
+    queries, ev = queries.reshape(n_chunks, chunk, 3), ev.reshape(n_chunks, chunk, 2)
+    if axis_devices(axis) > 1:
+        return share_out(lambda i: one((queries[i], ev[i])), n_chunks, n_chunks, axis).reshape(-1)[:n]
+    return jax.lax.map(one, (queries, ev)).reshape(-1)[:n]
 
 
 # ------------------------------------------------------------------------------------- checkpoints
