@@ -40,6 +40,43 @@ def timeit(fn, repeats: int) -> tuple[float, float]:
     return float(np.median(times)), compile_s
 
 
+def query_parts(learned, params, state, proxies, repeats: int) -> dict:
+    """The learned query's parts, each jitted alone on the same map and proxies (seconds): the kNN of every
+    scale (`features.neighbour_offsets`, and each scale's `features.knn` on its own), the view harmonics
+    and the decoder (`OccupancyNet.decode` in the query's chunks)."""
+    from flax import nnx
+
+    from magijax.occupancy import features as F
+    from magijax.occupancy.mapping import model_inputs, proxy_evidence
+
+    cfg = learned.cfg
+    points, valid, cams, cam_valid, q, hp = model_inputs(state, proxies)
+    scales = F.multiscale_points(points, valid, cfg.local_scales, cfg.downsample, cfg.local_k, hp)
+    knn = jax.jit(lambda sc, q: F.neighbour_offsets(sc, q, cfg.local_k))
+    out = {"part_knn_s": timeit(lambda: knn(scales, q), repeats)[0]}
+    for s, (pts, val) in enumerate(scales):
+        one = jax.jit(lambda p, v, q: F.knn(p, v, q, cfg.local_k))
+        out[f"part_knn_scale{s}_s"] = timeit(lambda: one(pts, val, q), repeats)[0]
+        out[f"part_knn_scale{s}_points"] = int(pts.shape[0])
+        d2 = jax.jit(lambda p, v, q: jax.lax.map(lambda c: jnp.min(jnp.where(
+            v[None], jnp.sum(c ** 2, -1)[:, None] - 2.0 * c @ p.T + jnp.sum(p ** 2, -1)[None], jnp.inf), -1),
+            q[: q.shape[0] // F.KNN_QUERIES * F.KNN_QUERIES].reshape(-1, F.KNN_QUERIES, 3)))
+        out[f"part_knn_scale{s}_distances_only_s"] = timeit(lambda: d2(pts, val, q), repeats)[0]
+    harm = jax.jit(lambda q: F.view_harmonics(q, cams, cam_valid))
+    out["part_harmonics_s"] = timeit(lambda: harm(q), repeats)[0]
+    offsets, mask = knn(scales, q)
+    h = harm(q)
+    ev = proxy_evidence(state)
+    model = nnx.merge(learned.graphdef, params)
+    gfeat = model.encode_global(*F.global_subset(points, valid, cfg.global_points, hp))
+    chunk = cfg.chunk
+    n = (q.shape[0] // chunk) * chunk  # whole chunks
+    dec = jax.jit(lambda *a: jax.lax.map(lambda x: model.decode(gfeat, *x), tuple(
+        y[:n].reshape((-1, chunk) + y.shape[1:]) for y in a)))
+    out["part_decoder_s"] = timeit(lambda: dec(offsets, mask, q, h, ev), repeats)[0] * q.shape[0] / n
+    return {k: round(v, 3) if isinstance(v, float) else v for k, v in out.items()}
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--proxies", type=int, default=20000)
@@ -50,6 +87,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--host-devices", type=int, default=None,
                     help="JAX CPU devices (config.use_host_devices; default: one per core, as the CLI); with "
                          "more than one, the learned query is also timed with its chunks shared over them")
+    ap.add_argument("--parts", action="store_true", help="also time the learned query's parts (kNN per scale, "
+                    "with its distances alone; view harmonics; decoder)")
     args = ap.parse_args(argv)
     from magijax.config import use_host_devices
 
@@ -92,6 +131,7 @@ def main(argv=None) -> dict:
     t_update, _ = timeit(lambda: upd(state, cam, c2w[0], depth[0], proxies, tol, DEFAULT_MAX_RANGE_FRACTION * scene.scale),
                          args.repeats)
     t_online, c_online = timeit(lambda: online(params, opt_state, state, proxies, jax.random.PRNGKey(0)), args.repeats)
+    parts = query_parts(learned, params, state, proxies, args.repeats) if args.parts else {}
     devices = jax.local_devices()
     shared = {}
     if len(devices) > 1:  # the chunks shared out over the host devices, as an episode alone runs the query
@@ -114,7 +154,7 @@ def main(argv=None) -> dict:
            "learned_query_s": round(t_learned, 3), "learned_points_per_s": round(args.proxies / t_learned),
            "learned_compile_s": round(c_learned, 1), "carving_query_s": round(t_carving, 5),
            "update_map_s": round(t_update, 4), "online_step_1024_s": round(t_online, 3),
-           "online_compile_s": round(c_online, 1), **shared,
+           "online_compile_s": round(c_online, 1), **shared, **parts,
            "load_average_before": [round(x, 2) for x in load0], "load_average_after": [round(x, 2) for x in load1]}
     print(json.dumps(res, indent=1))
     out = Path(args.out)
