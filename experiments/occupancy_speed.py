@@ -137,11 +137,12 @@ def main(argv=None) -> dict:
     if len(devices) > 1:  # the chunks shared out over the host devices, as an episode alone runs the query
         import dataclasses
 
-        rep = jax.sharding.PartitionSpec()
-        split = dataclasses.replace(learned, share_axis="views")
-        q_shared = jax.jit(jax.shard_map(lambda p, s, q: split.query(p, s, q),
-                                         mesh=jax.sharding.Mesh(np.array(devices), ("views",)),
-                                         in_specs=rep, out_specs=rep, check_vma=False))
+        from magijax.explore import VIEW_AXIS
+        from magijax.share import replicated
+
+        split = dataclasses.replace(learned, share_axis=VIEW_AXIS)
+        q_shared = jax.jit(replicated(lambda p, s, q: split.query(p, s, q),
+                                      jax.sharding.Mesh(np.array(devices), (VIEW_AXIS,))))
         t_shared, _ = timeit(lambda: q_shared(params, state, proxies), args.repeats)
         diff = float(np.max(np.abs(np.asarray(q_shared(params, state, proxies))
                                    - np.asarray(q_learned(params, state, proxies)))))

@@ -38,9 +38,11 @@ import trimesh
 
 from magijax import Camera, load_scene
 from magijax.actions import legal_moves, scene_action_space
+from magijax.explore import VIEW_AXIS
 from magijax.gain import coverage_gain, mark_observed
 from magijax.gaussians import Gaussians, sample_proxies
 from magijax.planner import PlannerConfig, PlanState, make_plan_step
+from magijax.share import replicated
 from magijax.splat import render
 
 
@@ -145,13 +147,11 @@ def bench_planner(args) -> list[dict]:
     for name, cache, shared in variants:
         config = PlannerConfig(cam=cam, space=space, d_th=d_th, tolerance=tol, safety_radius=safety,
                                max_beams=n_beams, max_horizon=horizon, mode=mode, view_cache=cache,
-                               view_axis="views" if shared else None)
+                               view_axis=VIEW_AXIS if shared else None)
         state = PlanState.create(config, g, start)
         fn = make_plan_step(config)
         if shared:
-            rep = jax.sharding.PartitionSpec()
-            fn = jax.shard_map(fn, mesh=jax.sharding.Mesh(np.array(devices), ("views",)), in_specs=rep,
-                               out_specs=rep, check_vma=False)
+            fn = replicated(fn, jax.sharding.Mesh(np.array(devices), (VIEW_AXIS,)))
         l0 = load()
         t = time.perf_counter()
         compiled = jax.jit(fn).lower(state).compile()

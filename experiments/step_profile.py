@@ -72,8 +72,6 @@ def median_time(fn, repeats: int) -> float:
 def run(args) -> dict:
     import importlib
 
-    from jax.sharding import PartitionSpec
-
     E = importlib.import_module("magijax.explore")  # the module (the package exports the function)
     from magijax import imagine
     from magijax.config import resolve
@@ -123,10 +121,7 @@ def run(args) -> dict:
         shared = getattr(st, "view_axis", None) is not None
 
         def on_mesh(fn):  # the episode's mesh when it shares its loops out (every device gets the same input)
-            if not shared:
-                return jax.jit(fn)
-            return jax.jit(jax.shard_map(fn, mesh=mesh, in_specs=PartitionSpec(), out_specs=PartitionSpec(),
-                                         check_vma=False))
+            return jax.jit(importlib.import_module("magijax.share").replicated(fn, mesh) if shared else fn)
         agent = jax.tree_util.tree_map(lambda x: jnp.asarray(x[0]), agents)
         task = jax.tree_util.tree_map(lambda x: jnp.asarray(x[0]), tasks)
         pose = np.asarray(c2w[0])

@@ -460,10 +460,15 @@ def batch_mesh(devices=None) -> jax.sharding.Mesh:
     return jax.sharding.Mesh(np.array(devices), (BATCH_AXIS,))
 
 
-def view_lanes(b: int, n_devices: int) -> int:
-    """Devices that share out the renders of each episode of a batch of ``b`` on ``n_devices``: the largest
-    divisor of ``n_devices`` not above ``n_devices // b`` (1 once ``b >= n_devices``). So an episode alone
-    uses every core of a CPU split into host devices, and a batch keeps one episode's search per device."""
+def view_lanes(b: int, n_devices: int, platform: str | None = None) -> int:
+    """Devices that share out the renders and query chunks of each episode of a batch of ``b`` on
+    ``n_devices`` (the 'views' axis of `episode_mesh`): on a CPU, the largest divisor of ``n_devices`` not
+    above ``n_devices // b`` (1 once ``b >= n_devices``), so an episode alone uses every core of a CPU split
+    into host devices and a batch keeps one episode per device. On other platforms (``platform``, default
+    the default backend) always 1: there a view batch is one vmapped call, and the replicas' float
+    scatter-adds need not agree bit for bit, which the replicated step relies on."""
+    if (platform or jax.default_backend()) != "cpu":
+        return 1
     cap = max(1, n_devices // max(int(b), 1))
     return max(d for d in range(1, cap + 1) if n_devices % d == 0)
 
@@ -475,9 +480,18 @@ def episode_mesh(devices, b: int) -> jax.sharding.Mesh:
     return jax.sharding.Mesh(np.array(devices).reshape(-1, lanes), (BATCH_AXIS, VIEW_AXIS))
 
 
+def batch_rows(b: int, n_pad: int, shards: int) -> list[int]:
+    """The row of each of ``b`` episodes in a padded batch of ``n_pad`` rows cut into ``shards`` equal
+    blocks (one per device of the 'batch' axis): episode i goes to block ``i % shards``, so every device
+    gets a real episode before any gets a second one, and the padding sits at the end of each block."""
+    per = n_pad // shards
+    return [(i % shards) * per + i // shards for i in range(b)]
+
+
 def padded_size(b: int, n_devices: int) -> int:
-    """Episodes a batch of ``b`` runs as: a multiple of the device count, at least two per device (a
-    one-trip loop lets XLA inline the episode step and compile it differently, changing last bits)."""
+    """Episodes a batch of ``b`` runs as on ``n_devices`` batch shards (the 'batch' axis of the mesh): a
+    multiple of their count, at least two per shard (a one-trip loop lets XLA inline the episode step and
+    compile it differently, changing last bits)."""
     return n_devices * max(2, -(-b // n_devices))
 
 
@@ -511,31 +525,34 @@ def _run_group(setups: list[_Setup], steps: int, mesh, keep_frames: bool, bar,
         st = dataclasses.replace(st, rules=dataclasses.replace(
             st.rules, backend=dataclasses.replace(st.rules.backend, share_axis=VIEW_AXIS)))
     n_pad = padded_size(b, mesh.shape[BATCH_AXIS])
-    pads = [setups[0]] * (n_pad - b)
-    agents = _stack([_pad_queue(s.agent, st.max_horizon) for s in setups + pads])
-    tasks = _stack([s.task for s in setups] + [s.task.replace(active=jnp.zeros((), bool)) for s in pads])
+    row = batch_rows(b, n_pad, mesh.shape[BATCH_AXIS])  # episode i's row in the padded batch
+    at = {r: i for i, r in enumerate(row)}
+    agents = _stack([_pad_queue(setups[at.get(r, 0)].agent, st.max_horizon) for r in range(n_pad)])
+    tasks = _stack([setups[at[r]].task if r in at else setups[0].task.replace(active=jnp.zeros((), bool))
+                    for r in range(n_pad)])
     sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(BATCH_AXIS))
     agents, tasks = jax.device_put((agents, tasks), sharding)
     # the start poses' c2w, computed by the program that computes every later one
     c2w = np.asarray(_start_c2w(tasks, agents))
     bumped = np.zeros(n_pad, bool)
     recs = [_Record(steps, keep_frames) for _ in setups]
-    scenes: dict[int, list[int]] = {}
+    scenes: dict[int, list[int]] = {}  # the rows of each scene's episodes
     for i, s in enumerate(setups):
-        scenes.setdefault(id(s.scene), []).append(i)
+        scenes.setdefault(id(s.scene), []).append(row[i])
     depth_p = np.zeros((n_pad, st.cam.height, st.cam.width), np.float32)
 
     for t in range(steps + 1):
         t0 = time.perf_counter()
         for idx in scenes.values():  # the host side: one embree call for all views of a scene
-            scene, cam_s = setups[idx[0]].scene, setups[idx[0]].cam_sensor
+            scene, cam_s = setups[at[idx[0]]].scene, setups[at[idx[0]]].cam_sensor
             if keep_frames:
                 depth_s, rgb = capture_depth(scene, cam_s, c2w[idx], return_rgb=True)
                 depth_p[idx] = capture_depth(scene, st.cam, c2w[idx])
             else:
                 (depth_s, depth_p[idx]), rgb = capture_depths(scene, (cam_s, st.cam), c2w[idx]), None
-            for k, (i, pts) in enumerate(zip(idx, backproject_each(cam_s, c2w[idx], depth_s))):
-                recs[i].c2w[t] = c2w[i]
+            for k, (r, pts) in enumerate(zip(idx, backproject_each(cam_s, c2w[idx], depth_s))):
+                i = at[r]
+                recs[i].c2w[t] = c2w[r]
                 recs[i].points.append(pts)
                 recs[i].coverage[t] = setups[i].tracker.update(pts)
                 if keep_frames:
@@ -545,15 +562,15 @@ def _run_group(setups: list[_Setup], steps: int, mesh, keep_frames: bool, bar,
                             jnp.asarray(depth_p), jnp.asarray(bumped))
         action, gain, legal, move, c2w_next = (np.asarray(x) for x in out)
         dt = time.perf_counter() - t_dec
-        if probe is not None:
-            probe(t, setups, agents, tasks)
+        if probe is not None:  # the episodes' rows, in the order of setups, on the host
+            probe(t, setups, *jax.tree_util.tree_map(lambda x: np.asarray(x)[np.asarray(row)], (agents, tasks)))
         if t == steps:
             for r in recs:
                 r.step_s[t] = time.perf_counter() - t0
             break
         bumped = np.zeros(n_pad, bool)
         for idx in scenes.values():  # the simulator: one ray cast for the moves of all episodes of a scene
-            s0 = setups[idx[0]]
+            s0 = setups[at[idx[0]]]
             idx = np.asarray(idx)
             try_ = idx[legal[idx]]
             bumped[idx] = action[idx] != NO_ACTION
@@ -561,7 +578,8 @@ def _run_group(setups: list[_Setup], steps: int, mesh, keep_frames: bool, bar,
                 bumped[try_] = segment_hits_mesh(s0.scene, move[try_, 0], move[try_, 1], s0.margin)
         c2w = np.where(bumped[:, None, None] | (action == NO_ACTION)[:, None, None], c2w, c2w_next)
         for i, r in enumerate(recs):
-            r.actions[t], r.gains[t], r.refused[t], r.plan_s[t] = action[i], gain[i], bumped[i], dt
+            k = row[i]
+            r.actions[t], r.gains[t], r.refused[t], r.plan_s[t] = action[k], gain[k], bumped[k], dt
             r.step_s[t] = time.perf_counter() - t0
         if bar is not None:
             bar.update(1)
@@ -627,16 +645,17 @@ def explore_batch(specs: list[dict], steps: int = 100, preset: str = "cpu", *, r
     one device call (map update, imagined-map refresh and beam search, for every episode), compiled once
     per batch shape (the batch's N_b / N_d maxima, the padded size); the episodes' host work of a step is
     batched too (one embree call for all views of a scene, both cameras, one for their moves). The batch axis
-    is sharded over ``devices`` (default: all local devices) on a 'batch' mesh axis and padded to at least
-    two episodes per device with masked episodes (`padded_size`).
+    is sharded over ``devices`` (default: all local devices) on the 'batch' axis of an ('batch', 'views')
+    mesh (`episode_mesh`: on a CPU, an episode alone shares its search and query over the 'views' axis) and
+    padded to at least two episodes per batch shard with masked episodes (`padded_size`, `batch_rows`).
 
     ``progress``: one bar per batch.  ``keep_frames``: keep the sensor's RGB + depth in ``ep.frames``.
     ``max_sizes``: (N_b, N_d) floors of the static search sizes of the beam-search batches, so that batches
     of a grid with smaller cells compile the same program (the run-time sizes are masked, bit-identically).
     ``probe(t, setups, agents, tasks)``: a diagnostic called on the host after the device call of step t of
-    each batch (`experiments/imagination.py`), with the batch's set-up episodes and its padded `Agent` and
-    `Task` rows (row i is ``setups[i]``; ``agents`` holds the map and plan the decision of step t used, and
-    is donated to the next call: copy what you keep). It must not change the episodes.
+    each batch (`experiments/imagination.py`), with the batch's set-up episodes and the `Agent` and `Task`
+    rows of its episodes, on the host (row i is ``setups[i]``; ``agents`` holds the map and plan the
+    decision of step t used). It must not change the episodes.
     """
     if max_sizes is not None:
         if len(max_sizes) != 2 or min(int(x) for x in max_sizes) < 1:

@@ -271,8 +271,10 @@ def map_compacted(fn, args, todo, n_todo, acc, write, per_batch: int, axis: str 
     ``axis``: the name of a `jax.shard_map` mesh axis this runs replicated over (same inputs on every device
     of the axis). Its D devices then share out the batches (`share.share_out`: device d does batches d,
     d + D, ..., and the results are gathered over the axis) and every device folds all results into ``acc``
-    in compacted order, so ``acc`` ends the same on every device and the same as with one device (each
-    row's ``fn`` is the same computation wherever it runs). With D = 1 it is the plain loop.
+    in compacted order, so ``acc`` ends the same on every device, and the same as the unshared loop in the
+    same program (each row's ``fn`` is the same computation wherever it runs). The shared branch always
+    gathers and writes all ``M`` rows (zeros past ``n_todo``), and holds them twice (the buffer and the
+    gather): about ``2 M (N + H W)`` floats for the view cache. With D = 1 it is the plain loop.
     """
     m = todo.shape[0]
     order = jnp.argsort(~todo, stable=True).astype(jnp.int32)
@@ -628,9 +630,10 @@ class PlannerConfig:
       mode: renderer mode (None = `render`'s default).
       render_batch, render_options, view_cache: see `beam_search`.
       view_axis: the name of a mesh axis the plan step runs replicated over inside `jax.shard_map` (every
-        device of the axis gets the same state): its devices share out the views of each search step and
-        gather them (`map_compacted`), so one search uses all of them. The plan is the same bit for bit as
-        on one device (tested). None (default): no such axis.
+        device of the axis gets the same state, `share.replicated`): its devices share out the views of each
+        search step and gather them (`map_compacted`), so one search uses all of them. The plan is bit for
+        bit that of the same program without the axis (tested); against one device, gains may differ in the
+        last bit as between any two device counts. For CPUs (`explore.view_lanes`). None (default): none.
     """
 
     cam: Camera

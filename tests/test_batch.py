@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from magijax.explore import compiled_programs, explore, explore_batch, padded_size
+from magijax.explore import batch_rows, compiled_programs, explore, explore_batch, padded_size
 from magijax.grid import load_records, resolve_jobs, run_grid
 
 TIMING = ("wall_s", "compile_s", "plan_s", "step_s", "batch")
@@ -54,6 +54,9 @@ def test_batch_equals_each_episode_alone_and_compiles_once():
 def test_padding_keeps_two_episodes_per_device():
     assert [padded_size(b, 1) for b in (1, 2, 3)] == [2, 2, 3]
     assert [padded_size(b, 2) for b in (1, 3, 4, 5)] == [4, 4, 4, 6]
+    # every shard gets a real episode before any gets a second one; the padding ends each shard
+    assert batch_rows(2, 4, 2) == [0, 2] and batch_rows(3, 4, 2) == [0, 2, 1]
+    assert batch_rows(5, 6, 2) == [0, 3, 1, 4, 2] and batch_rows(3, 3, 1) == [0, 1, 2]
 
 
 SHARDED = textwrap.dedent("""

@@ -78,7 +78,8 @@ class OccupancyBackend:
 
     def logits(self, params, map_state: MapState, queries, evidence=None) -> jax.Array:
         """``learned`` only: logits ``[Q]`` of ``queries: [Q, 3]`` (world) with carving counts ``evidence:
-        [Q, 2]`` (None: none); differentiable in ``params``."""
+        [Q, 2]`` (None: none); differentiable in ``params`` (without ``share_axis``: a shared query's loop
+        is not reverse-differentiable)."""
         if self.name != "learned":
             raise ValueError(f"logits are defined for the learned backend only, not {self.name!r}")
         points, valid, cams, cam_valid, q, hash_points = model_inputs(map_state, queries)
