@@ -254,7 +254,9 @@ def view_gain(p: Problem, novelty, c2w) -> tuple[jax.Array, jax.Array]:
 
 def view_contribution(p: Problem, c2w) -> tuple[jax.Array, jax.Array]:
     """(``d gain / d novelty [N]``, median depth ``[H, W]``) of one view (`gain.gain_contribution`)."""
-    contrib, r = gain_contribution(p.g, p.cam, c2w, p.d_th, mode=p.mode, **dict(p.render_options))
+    # a Gaussian at novelty 0 at the start gains nothing in any beam (novelty only falls): not its contribution
+    contrib, r = gain_contribution(p.g, p.cam, c2w, p.d_th, mode=p.mode, only_novel=True,
+                                   **dict(p.render_options))
     return contrib, r.depth
 
 

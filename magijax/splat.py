@@ -481,24 +481,44 @@ def _composite_exact(sc: _Screen, novelty, layout: _Layout, ranked, hw: int, wid
     return nov[:hw], 1.0 - jnp.exp(log_t[:hw]), dep[:hw], cells
 
 
-def _weights_pass(chunk_cells, steps: int, per_step: int, q, n: int, total, skip: bool, axes: frozenset):
+def _weights_pass(chunk_cells, steps: int, per_step: int, q, n: int, total, skip: bool, axes: frozenset,
+                  needed=None, pass_last=None):
     """Second pass of `render_contributions`: per Gaussian ``(sum_f q[slot_f] v_f, sum_f alpha_f)`` ``[N]``
     over its fragments f, ``steps`` chunks of ``per_step`` blocks (the chunks past ``total`` blocks skipped).
     ``chunk_cells(k, last) -> (slot, v [M, BLOCK], alpha [M, BLOCK], owners [M], last)`` gives chunk k's
     cells (fast mode recomputes them, with ``last`` the owner carried between chunks; exact mode reads the
     kept ones); ``v`` is absorbance (fast) or ``T alpha`` (exact); ``q`` is the flat per-slot factor, 0 at
-    the dead slot."""
+    the dead slot. ``needed [steps]``: also skip the chunks it marks False (`_needed_chunks`); a skipped
+    chunk still passes its owners on (``pass_last(k, last)``), so the next chunk's first blocks keep theirs."""
     def step(carry, k):
         def work(carry):
             w, f, last = carry
             slot, v, alpha, gid, last = chunk_cells(k, last)
             wb = jnp.sum(q[slot].reshape(v.shape) * v, axis=-1)  # a block's cells have one owner
             return w.at[gid].add(wb), f.at[gid].add(jnp.sum(alpha, axis=-1)), last
-        return _skippable(skip, k * per_step < total, work, carry, axes), None
+        if needed is None or not skip:
+            return _skippable(skip, k * per_step < total, work, carry, axes), None
+
+        def idle(carry):
+            w, f, last = carry
+            return w, f, pass_last(k, last)
+        return jax.lax.cond((k * per_step < total) & needed[k], lambda c: _vary(work(c), axes),
+                            lambda c: _vary(idle(c), axes), carry), None
 
     zeros = jnp.zeros(n, jnp.float32)
     (w, f, _), _ = jax.lax.scan(step, _vary((zeros, zeros, jnp.int32(-1)), axes), jnp.arange(steps, dtype=jnp.int32))
     return w, f
+
+
+def _needed_chunks(start, nblk, need, per_step: int, steps: int) -> jax.Array:
+    """``[steps]`` bool: the chunks of ``per_step`` blocks that hold a block of a Gaussian in ``need [N]``
+    (its blocks ``[start, start + nblk)``). Conservative: a Gaussian the capacity dropped may mark chunks."""
+    on = need & (nblk > 0)
+    first = jnp.clip(start // per_step, 0, steps - 1)
+    last = jnp.clip((start + nblk - 1) // per_step, 0, steps - 1)
+    marks = (jnp.zeros(steps + 1, jnp.int32).at[jnp.where(on, first, steps)].add(1)
+             .at[jnp.where(on, last + 1, steps)].add(-1))
+    return jnp.cumsum(marks[:steps]) > 0
 
 
 # ------------------------------------------------------------------------------------------ one view
@@ -511,6 +531,7 @@ class _Config(NamedTuple):
     max_fragments: int | None
     n_bins: int
     cpu_map: bool = True  # False: plain vmap on every platform (tests use it to cover the GPU path)
+    only_novel: bool = False  # render_contributions: only for the Gaussians with novelty > 0
 
 
 def _capacities(cam: Camera, n: int, max_visible, max_fragments):
@@ -541,11 +562,11 @@ def _view(cfg: _Config, skip: bool, g, cam: Camera, c2w, keep: bool = False, wit
         layout, _ = _fast_layout(sc, max_blocks, cfg.n_bins, hw, skip, axes)
         nov, alpha, depth, factor, table = _composite_fast(sc, g.novelty, layout, n, hw, cam.width, cfg.n_bins,
                                                            skip, axes, with_novelty, keep)
-        extra = (table, layout, factor, axes)
+        extra = (table, layout, factor, axes, sc.blocks)
     else:
         layout, ranked, _ = _exact_layout(sc, c, max_blocks)
         nov, alpha, depth, cells = _composite_exact(sc, g.novelty, layout, ranked, hw, cam.width, skip, axes, keep)
-        extra = (cells, layout, None, axes)
+        extra = (cells, layout, None, axes, sc.blocks)
     shape = (cam.height, cam.width)
     r = Render(novelty=nov.reshape(shape), alpha=alpha.reshape(shape), depth=depth.reshape(shape))
     return r, (extra if keep else None)
@@ -572,7 +593,8 @@ def _contrib_view(cfg: _Config, weights, skip: bool, g, cam: Camera, c2w, weight
     Gaussian (fast: the chunks' cells are recomputed, cheaper than storing them; exact: the render keeps
     each cell's ``T alpha``, which only its depth-ordered pass knows)."""
     n = g.means.shape[-2]
-    r, (data, layout, factor, axes) = _view(cfg, skip, g, cam, c2w, keep=True, with_novelty=cfg.mode != "fast")
+    r, (data, layout, factor, axes, nblk) = _view(cfg, skip, g, cam, c2w, keep=True,
+                                                  with_novelty=cfg.mode != "fast")
     w = jnp.asarray(weights(r, weight_args), jnp.float32).reshape(-1)
     if cfg.mode == "fast":  # factor(bin, p) W(p) per slot; the dead slot is bins (hw + 1)
         per_bin = factor * jnp.concatenate([w, jnp.zeros(1, jnp.float32)])[None, :]
@@ -581,15 +603,27 @@ def _contrib_view(cfg: _Config, weights, skip: bool, g, cam: Camera, c2w, weight
         def chunk_cells(k, last):
             keys, gid, _, slot, alpha, a = _fast_chunk(data, layout, n, cam.width, q.shape[0] - 1, k, last)
             return slot, a, alpha, gid, keys[-1]
+
+        def pass_last(k, last):  # the owner after chunk k: the last Gaussian starting in it, or the one before
+            return jnp.maximum(last, jnp.max(jax.lax.dynamic_slice_in_dim(layout.mark, k * FAST_CHUNK, FAST_CHUNK)))
         steps, per_step = layout.mark.shape[-1] // FAST_CHUNK, FAST_CHUNK
     else:  # W(p) per pixel; the dead slot is hw
         q = jnp.concatenate([w, jnp.zeros(1, jnp.float32)])
 
         def chunk_cells(k, last):
             return (*(x[k] for x in data), last)
+
+        def pass_last(k, last):  # exact mode keeps each cell's owner
+            return last
         steps, per_step = data[0].shape[0], EXACT_CHUNK
-    weighted, footprint = _weights_pass(chunk_cells, steps, per_step, q, n, layout.total, skip, axes)
-    return Contributions(render=r, weighted=weighted, footprint=footprint)
+    if not cfg.only_novel:
+        weighted, footprint = _weights_pass(chunk_cells, steps, per_step, q, n, layout.total, skip, axes)
+        return Contributions(render=r, weighted=weighted, footprint=footprint)
+    need = jnp.asarray(g.novelty, jnp.float32) > 0
+    needed = _needed_chunks(layout.start, nblk, need, per_step, steps)
+    weighted, footprint = _weights_pass(chunk_cells, steps, per_step, q, n, layout.total, skip, axes, needed,
+                                        pass_last)
+    return Contributions(render=r, weighted=jnp.where(need, weighted, 0.0), footprint=jnp.where(need, footprint, 0.0))
 
 
 # ----------------------------------------------------------------------------------------- batching
@@ -702,7 +736,7 @@ def render(g, cam: Camera, c2w, mode: str = DEFAULT_MODE, *, near: float = NEAR,
 
 def render_contributions(g, cam: Camera, c2w, weights, weight_args=None, mode: str = DEFAULT_MODE, *,
                          near: float = NEAR, max_visible: int | None = None, max_fragments: int | None = None,
-                         n_bins: int = DEFAULT_BINS) -> Contributions:
+                         n_bins: int = DEFAULT_BINS, only_novel: bool = False) -> Contributions:
     """Render view ``c2w [4, 4]`` and what each Gaussian gives it (`Contributions`), in one forward pass.
 
     The novelty image is linear in the Gaussians' novelty ``n``, and ``W = weights(render, weight_args)
@@ -720,6 +754,10 @@ def render_contributions(g, cam: Camera, c2w, weights, weight_args=None, mode: s
         of the compiled program's key), e.g. `gain.gain_weights` of the depth.
       weight_args: a pytree of arrays passed to ``weights`` (run-time values such as ``d_th``).
       mode, near, max_visible, max_fragments, n_bins: as for `render`.
+      only_novel: contributions (weighted and footprint) only for the Gaussians whose novelty is > 0, 0 for
+        the others; the second pass skips the chunks of cells that hold none of theirs. For callers whose
+        novelty can only fall to 0 (the planner's view cache: a Gaussian at novelty 0 gains nothing in any
+        beam), it gives the same numbers where they matter, bit for bit, for less work.
     Returns: `Contributions` (render, weighted ``[N]``, footprint ``[N]``); jit- and vmap-able (batched as
     `render` is), not differentiable. Raises ValueError as `render` does.
     """
@@ -730,7 +768,8 @@ def render_contributions(g, cam: Camera, c2w, weights, weight_args=None, mode: s
         raise ValueError(f"n_bins must be >= 1, got {n_bins}")
     _capacities(cam, g.means.shape[-2], max_visible, max_fragments)
     cfg = _Config(mode=mode, near=float(near), max_visible=None if max_visible is None else int(max_visible),
-                  max_fragments=None if max_fragments is None else int(max_fragments), n_bins=int(n_bins))
+                  max_fragments=None if max_fragments is None else int(max_fragments), n_bins=int(n_bins),
+                  only_novel=bool(only_novel))
     return _contributor(cfg, weights)(_as_arrays(g), _as_arrays(cam), jnp.asarray(c2w, jnp.float32),
                                       _as_arrays(weight_args))
 

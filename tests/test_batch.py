@@ -59,31 +59,6 @@ def test_padding_keeps_two_episodes_per_device():
     assert batch_rows(5, 6, 2) == [0, 3, 1, 4, 2] and batch_rows(3, 3, 1) == [0, 1, 2]
 
 
-SHARDED = textwrap.dedent("""
-    import json, sys
-    import jax
-    from magijax.explore import explore, explore_batch
-    assert jax.local_device_count() == 2
-    specs = [dict(scene="castle_60m", seed=s, n_beams=2, horizon=2, occupancy="oracle") for s in range(3)]
-    a = explore_batch(specs, steps=3, preset="tiny")                                # 3 episodes on 2 devices
-    b = explore_batch(specs, steps=3, preset="tiny", devices=jax.local_devices()[:1])
-    c = explore(**specs[1], steps=3, preset="tiny")                                 # alone, on 2 devices
-    print(json.dumps([[e.coverage.tolist(), e.c2w.tolist(), e.gains.tolist()] for e in a + b + [c]]))
-""")
-
-
-def test_sharded_over_two_devices_equals_one_device():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
-    out = subprocess.run([sys.executable, "-c", SHARDED], env=env, capture_output=True, text=True, timeout=600)
-    assert out.returncode == 0, out.stderr[-2000:]
-    eps = json.loads(out.stdout.strip().splitlines()[-1])
-    assert eps[6] == eps[1]  # with two devices too, an episode alone is the same episode in a batch
-    for a, b in zip(eps[:3], eps[3:6]):
-        assert a[:2] == b[:2]  # coverage and poses bit for bit
-        # XLA compiles the partitioned program on its own: imagined gains may differ in the last bit
-        np.testing.assert_allclose(a[2], b[2], rtol=1e-6)
-
-
 GRID = [dict(scene=s, policy="magician", seed=k, n_beams=nb, horizon=2, occupancy="carving")
         for s, k, nb in (("castle_60m", 0, 1), ("castle_60m", 1, 2), ("vizdoom_my_way_home", 0, 2))]
 

@@ -11,7 +11,7 @@ from magijax.gain import coverage_gain, gain_contribution, gain_weights, hidden_
 from magijax.gaussians import Gaussians
 from magijax import splat
 from magijax.gain import _gain_pixel_weights
-from magijax.splat import NEAR, Render, render, render_contributions
+from magijax.splat import NEAR, Render, render, render_contributions, render_stats
 
 CAM = Camera.from_fov(24, 32, 60.0)
 
@@ -261,3 +261,32 @@ def test_mark_observed_only_clears_novelty(seed, tolerance, hit_share):
     assert np.all((nov == before) | (nov == 0.0))
     more = np.asarray(_MARK(g, c2w, depth, jnp.float32(tolerance + 1.0)))
     assert np.all(more[nov == 0.0] == 0.0)
+
+
+def test_only_novel_contributions_are_the_full_ones_for_novel_gaussians_and_zero_for_the_rest():
+    """`render_contributions(only_novel=True)` (the planner's view cache): the chunks of cells without a
+    Gaussian of novelty > 0 are skipped, and the novel Gaussians' contributions and footprints are the full
+    pass's bit for bit (the others 0), in both modes, with a view of many chunks whose last Gaussians (as the
+    surface Gaussians of an episode), a run of whole chunks in the middle (a skipped chunk before needed
+    ones: the owners must carry over it) and a random third of the rest are at novelty 0."""
+    rng = np.random.default_rng(5)
+    n = 1500
+    means = np.stack([rng.uniform(-3, 3, n), rng.uniform(3, 9, n), rng.uniform(-2, 2, n)], -1)
+    i = np.arange(n)
+    novelty = np.where((i >= 1200) | ((i >= 450) & (i < 900)) | (rng.uniform(size=n) < 0.3), 0.0,
+                       rng.uniform(0.2, 1, n))
+    g = Gaussians(means=jnp.asarray(means, jnp.float32), radii=jnp.asarray(rng.uniform(0.2, 0.8, n), jnp.float32),
+                  opacity=jnp.asarray(rng.uniform(0.3, 1.0, n), jnp.float32), novelty=jnp.asarray(novelty, jnp.float32))
+    c2w = look_at(jnp.zeros(3, jnp.float32), jnp.array([0.0, 6.0, 0.0]))
+    cap = 400 * CAM.height * CAM.width
+    for mode, chunk in (("fast", splat.FAST_CHUNK), ("exact", splat.EXACT_CHUNK)):
+        full, part = (jax.jit(lambda c, o=o: render_contributions(g, CAM, c, _gain_pixel_weights, jnp.float32(4.0),
+                                                                  mode=mode, max_fragments=cap, only_novel=o))(c2w)
+                      for o in (False, True))
+        blocks = int(render_stats(g, CAM, c2w, max_fragments=cap).kept_blocks)
+        assert blocks > 3 * chunk  # several chunks, the last ones surface-like
+        novel = novelty > 0
+        for a, b in ((full.weighted, part.weighted), (full.footprint, part.footprint)):
+            np.testing.assert_array_equal(np.asarray(b)[novel], np.asarray(a)[novel])
+            assert not np.asarray(b)[~novel].any() and np.asarray(a)[~novel].any()
+        np.testing.assert_array_equal(part.render.depth, full.render.depth)

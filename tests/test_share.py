@@ -1,5 +1,6 @@
-"""Sharing one episode's loops over the devices of a mesh axis (`magijax.share`): the search's renders and
-the occupancy query's chunks, split over two host devices, give what one device gives, bit for bit."""
+"""Two host devices, in one subprocess (`XLA_FLAGS=--xla_force_host_platform_device_count=2`): episodes sharded
+over them against one device, and one episode's loops shared over them (`magijax.share`: the search's renders,
+the occupancy query's chunks) against the same program unshared, bit for bit."""
 
 import json
 import os
@@ -8,37 +9,46 @@ import sys
 import textwrap
 
 import numpy as np
+import pytest
 
 from magijax.explore import view_lanes
 
+SHARDED = textwrap.dedent("""
+    import jax
+    from magijax.explore import explore, explore_batch
+    assert jax.local_device_count() == 2
+    specs = [dict(scene="castle_60m", seed=s, n_beams=2, horizon=2, occupancy="oracle") for s in range(3)]
+    a = explore_batch(specs, steps=3, preset="tiny")                                # 3 episodes on 2 devices
+    b = explore_batch(specs, steps=3, preset="tiny", devices=jax.local_devices()[:1])
+    c = explore(**specs[1], steps=3, preset="tiny")                         # alone on 2 devices: shared
+    out["episodes"] = [[e.coverage.tolist(), e.c2w.tolist(), e.gains.tolist()] for e in a + b + [c]]
+""")
+
 TWO_DEVICES = textwrap.dedent("""
     import dataclasses, json, sys
+    out = {}
+""") + SHARDED + textwrap.dedent("""
     sys.path.insert(0, "tests")
     import jax, jax.numpy as jnp, numpy as np
     from magijax.share import replicated, share_out
-    from magijax.planner import PlannerConfig, PlanState, make_plan_step
     from magijax.occupancy import model as M
-    from test_planner import CAM, D_TH, G, RENDER, SAFETY, SPACE, START, TOL
     from test_occupancy_model import TINY, random_map
     assert jax.local_device_count() == 2
     mesh = jax.sharding.Mesh(np.array(jax.devices()), ("views",))
     def split(fn):  # replicated over the two devices, the same inputs on both
         return jax.jit(replicated(fn, mesh))
-    out = {}
     # share_out: 7 of 9 iterations (a traced count), two outputs of other shapes
     got = split(lambda n: share_out(lambda i: (i * 10.0, jnp.full((2,), i)), n, 9, "views"))(jnp.int32(7))
     out["share_out"] = [np.asarray(x).tolist() for x in got]
-    # the beam search without and with its renders shared over the two devices (the same program otherwise):
-    # the view cache's renders one at a time, and the direct renders two per iteration
-    for name, extra in (("cached", {}), ("direct", {"view_cache": False, "render_batch": 2})):
-        cfg = PlannerConfig(cam=CAM, space=SPACE, d_th=D_TH, tolerance=TOL, safety_radius=SAFETY, max_beams=3,
-                            max_horizon=3, render_options=tuple(RENDER.items()), **extra)
-        state = PlanState.create(cfg, G, SPACE.state(START))
-        one = split(make_plan_step(cfg))(state)
-        two = split(make_plan_step(dataclasses.replace(cfg, view_axis="views")))(state)
-        out[name] = [bool(np.array_equal(a, b)) for a, b in
-                     zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(two))]
-        out[name + "_views"], out[name + "_steps"] = int(two.n_views), int(two.n_steps)
+    # planner.map_compacted shared against unshared (the view cache's search, one view per iteration, is
+    # shared in episode c above): 4 flagged rows of 6, one and two per iteration
+    from magijax.planner import map_compacted
+    todo = jnp.array([True, False, True, True, False, True])
+    write = lambda acc, k, base, o: acc.at[k].set(o, mode="drop")
+    for per_batch in (1, 2):
+        run = lambda axis: split(lambda x: map_compacted(lambda v: (v * v, v + 1.0)[0], (x,), todo, jnp.sum(todo),
+                                                         jnp.zeros(6), write, per_batch, axis))(jnp.arange(6.0))
+        out[f"compacted_{per_batch}"] = [np.asarray(run(None)).tolist(), np.asarray(run("views")).tolist()]
     # the occupancy query: 150 queries in 3 chunks of 64 (the last padded)
     graphdef, params = M.init_model(TINY, seed=0)
     points, valid, cams, cam_valid = random_map(np.random.default_rng(0))
@@ -50,18 +60,30 @@ TWO_DEVICES = textwrap.dedent("""
 """)
 
 
-def test_two_devices_share_the_renders_and_the_query_chunks_bit_for_bit():
+@pytest.fixture(scope="module")
+def two_devices() -> dict:
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
     res = subprocess.run([sys.executable, "-c", TWO_DEVICES], env=env, capture_output=True, text=True, timeout=600,
                          cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     assert res.returncode == 0, res.stderr[-3000:]
-    out = json.loads(res.stdout.strip().splitlines()[-1])
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def test_sharded_over_two_devices_equals_one_device(two_devices):
+    eps = two_devices["episodes"]
+    assert eps[6] == eps[1]  # with two devices too, an episode alone (its loops shared) is the same in a batch
+    for a, b in zip(eps[:3], eps[3:6]):
+        assert a[:2] == b[:2]  # coverage and poses bit for bit
+        # XLA compiles the partitioned program on its own: imagined gains may differ in the last bit
+        np.testing.assert_allclose(a[2], b[2], rtol=1e-6)
+
+
+def test_two_devices_share_the_renders_and_the_query_chunks_bit_for_bit(two_devices):
+    out = two_devices
     assert out["share_out"] == [[0.0, 10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 0.0, 0.0],
                                 [[i, i] for i in range(7)] + [[0, 0], [0, 0]]]
-    for name in ("cached", "direct"):
-        assert all(out[name]), name  # every field of the plan
-        assert out[name + "_steps"] == 3 and out[name + "_views"] > 10  # a real search, its views shared out
-    assert out["direct_views"] > out["cached_views"]
+    for per_batch in (1, 2):
+        assert out[f"compacted_{per_batch}"] == [[0.0, 0.0, 4.0, 9.0, 0.0, 25.0]] * 2
     assert out["logits"]
 
 
