@@ -279,12 +279,13 @@ def map_compacted(fn, args, todo, n_todo, acc, write, per_batch: int, axis: str 
     gather): about ``2 M (N + H W)`` floats for the view cache. With D = 1 it is the plain loop.
     """
     m = todo.shape[0]
+    n_batches = -(-m // per_batch)
     order = jnp.argsort(~todo, stable=True).astype(jnp.int32)
     order = jnp.concatenate([order, jnp.full((per_batch,), m, jnp.int32)])
-    lanes = jnp.arange(per_batch, dtype=jnp.int32)
+    keys = jnp.where(jnp.arange(m + per_batch) < n_todo, order, m)  # compacted rows, then padding (M)
 
     def batch(base):
-        k = jnp.where(base + lanes < n_todo, jax.lax.dynamic_slice_in_dim(order, base, per_batch), m)
+        k = jax.lax.dynamic_slice_in_dim(keys, base, per_batch)
         picked = jax.tree_util.tree_map(lambda x: x[jnp.minimum(k, m - 1)], args)
         if per_batch == 1:  # no vmap at all: the unbatched render is the fastest on a CPU
             out = fn(*jax.tree_util.tree_map(lambda x: x[0], picked))
@@ -299,11 +300,9 @@ def map_compacted(fn, args, todo, n_todo, acc, write, per_batch: int, axis: str 
 
         return jax.lax.fori_loop(0, n_iter, body, acc)
 
-    out = share_out(lambda i: batch(i * per_batch)[1], n_iter, -(-m // per_batch), axis)
+    out = share_out(lambda i: batch(i * per_batch)[1], n_iter, n_batches, axis)
     out = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), out)  # compacted order
-    pos = jnp.arange(jax.tree_util.tree_leaves(out)[0].shape[0], dtype=jnp.int32)
-    k = jnp.where(pos < n_todo, order[jnp.minimum(pos, m - 1)], m)
-    return write(acc, k, 0, out)
+    return write(acc, keys[:n_batches * per_batch], 0, out)
 
 
 def direct_gains(p: Problem, beams: BeamState, nxt, valid) -> tuple[jax.Array, jax.Array, jax.Array]:

@@ -481,29 +481,30 @@ def _composite_exact(sc: _Screen, novelty, layout: _Layout, ranked, hw: int, wid
     return nov[:hw], 1.0 - jnp.exp(log_t[:hw]), dep[:hw], cells
 
 
-def _weights_pass(chunk_cells, steps: int, per_step: int, q, n: int, total, skip: bool, axes: frozenset,
-                  needed=None, pass_last=None):
+def _weights_pass(chunk_cells, pass_last, steps: int, per_step: int, q, n: int, total, skip: bool,
+                  axes: frozenset, needed=None):
     """Second pass of `render_contributions`: per Gaussian ``(sum_f q[slot_f] v_f, sum_f alpha_f)`` ``[N]``
-    over its fragments f, ``steps`` chunks of ``per_step`` blocks (the chunks past ``total`` blocks skipped).
+    over its fragments f, ``steps`` chunks of ``per_step`` blocks (the chunks past ``total`` blocks skipped,
+    and with ``needed [steps]`` those it marks False, `_needed_chunks`).
     ``chunk_cells(k, last) -> (slot, v [M, BLOCK], alpha [M, BLOCK], owners [M], last)`` gives chunk k's
     cells (fast mode recomputes them, with ``last`` the owner carried between chunks; exact mode reads the
     kept ones); ``v`` is absorbance (fast) or ``T alpha`` (exact); ``q`` is the flat per-slot factor, 0 at
-    the dead slot. ``needed [steps]``: also skip the chunks it marks False (`_needed_chunks`); a skipped
-    chunk still passes its owners on (``pass_last(k, last)``), so the next chunk's first blocks keep theirs."""
+    the dead slot. A skipped chunk still passes its owners on (``pass_last(k, last)``), so the next chunk's
+    first blocks keep theirs."""
     def step(carry, k):
         def work(carry):
             w, f, last = carry
             slot, v, alpha, gid, last = chunk_cells(k, last)
             wb = jnp.sum(q[slot].reshape(v.shape) * v, axis=-1)  # a block's cells have one owner
             return w.at[gid].add(wb), f.at[gid].add(jnp.sum(alpha, axis=-1)), last
-        if needed is None or not skip:
-            return _skippable(skip, k * per_step < total, work, carry, axes), None
 
         def idle(carry):
             w, f, last = carry
             return w, f, pass_last(k, last)
-        return jax.lax.cond((k * per_step < total) & needed[k], lambda c: _vary(work(c), axes),
-                            lambda c: _vary(idle(c), axes), carry), None
+        if not skip:
+            return work(carry), None
+        live = (k * per_step < total) if needed is None else (k * per_step < total) & needed[k]
+        return jax.lax.cond(live, lambda c: _vary(work(c), axes), lambda c: _vary(idle(c), axes), carry), None
 
     zeros = jnp.zeros(n, jnp.float32)
     (w, f, _), _ = jax.lax.scan(step, _vary((zeros, zeros, jnp.int32(-1)), axes), jnp.arange(steps, dtype=jnp.int32))
@@ -616,14 +617,13 @@ def _contrib_view(cfg: _Config, weights, skip: bool, g, cam: Camera, c2w, weight
         def pass_last(k, last):  # exact mode keeps each cell's owner
             return last
         steps, per_step = data[0].shape[0], EXACT_CHUNK
-    if not cfg.only_novel:
-        weighted, footprint = _weights_pass(chunk_cells, steps, per_step, q, n, layout.total, skip, axes)
-        return Contributions(render=r, weighted=weighted, footprint=footprint)
-    need = jnp.asarray(g.novelty, jnp.float32) > 0
-    needed = _needed_chunks(layout.start, nblk, need, per_step, steps)
-    weighted, footprint = _weights_pass(chunk_cells, steps, per_step, q, n, layout.total, skip, axes, needed,
-                                        pass_last)
-    return Contributions(render=r, weighted=jnp.where(need, weighted, 0.0), footprint=jnp.where(need, footprint, 0.0))
+    need = jnp.asarray(g.novelty, jnp.float32) > 0 if cfg.only_novel else None
+    needed = None if need is None else _needed_chunks(layout.start, nblk, need, per_step, steps)
+    weighted, footprint = _weights_pass(chunk_cells, pass_last, steps, per_step, q, n, layout.total, skip, axes,
+                                        needed)
+    if need is not None:
+        weighted, footprint = jnp.where(need, weighted, 0.0), jnp.where(need, footprint, 0.0)
+    return Contributions(render=r, weighted=weighted, footprint=footprint)
 
 
 # ----------------------------------------------------------------------------------------- batching
