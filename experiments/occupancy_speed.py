@@ -5,8 +5,9 @@
 Builds the map of ``--views`` random views of castle_60m (64 x 112 depth, 512 points per view, the closed
 loop's `update_map`), draws ``--proxies`` uniform proxies in the scene box, and times (after compilation,
 median of ``--repeats``) the jitted `learned` query, the `carving` query, one `update_map`, and one online
-training step. Prints a table and writes ``docs/occupancy_speed.json``; timings on a shared CPU are noisy,
-so the load average is recorded beside them. With more than one host device (the CPU split one device per
+training step; then the episode's online step (512 samples) in one part and in two, in turns on one
+device, and shared out over the host devices (`make_online_train_step(parts=, axis=)`). Prints a table and
+writes ``docs/occupancy_speed.json``; timings on a shared CPU are noisy, so the load average is recorded beside them. With more than one host device (the CPU split one device per
 core, as the CLI splits it) the learned query is timed a second time with its chunks shared out over the
 devices (`OccupancyBackend.share_axis`, as an episode alone runs it) and compared with the first.
 """
@@ -38,6 +39,40 @@ def timeit(fn, repeats: int) -> tuple[float, float]:
         jax.block_until_ready(fn())
         times.append(time.perf_counter() - t0)
     return float(np.median(times)), compile_s
+
+
+def online_parts(learned, params, state, proxies, repeats: int, rounds: int = 5) -> dict:
+    """The episode's online step (512 samples, AdamW) in one part and in two (`make_online_train_step(parts=)`,
+    `ImagineConfig.online_parts`) on the first device, timed in turns (``rounds`` rounds of ``repeats`` calls
+    each, the median of the rounds' medians), and with more than one host device the two parts shared out over them (as an
+    episode alone runs them), checked bit for bit against the same step unshared on those devices."""
+    from magijax.explore import VIEW_AXIS
+    from magijax.occupancy.train import make_online_train_step
+    from magijax.share import replicated
+
+    opt = optax.adamw(1e-4)
+    opt_state = opt.init(params)
+    key = jax.random.PRNGKey(0)
+
+    def step(parts, axis=None):
+        return make_online_train_step(learned.graphdef, learned.cfg, opt, n_samples=512, parts=parts, axis=axis)
+    runs = {"online_512_parts1": jax.jit(step(1)), "online_512_parts2": jax.jit(step(2))}
+    devices = jax.local_devices()
+    mesh = jax.sharding.Mesh(np.array(devices), (VIEW_AXIS,))
+    if len(devices) > 1:
+        runs["online_512_parts2_shared"] = jax.jit(replicated(step(2, VIEW_AXIS), mesh))
+    times = {k: [] for k in runs}
+    for _ in range(rounds):
+        for k, f in runs.items():
+            times[k].append(timeit(lambda: f(params, opt_state, state, proxies, key), repeats)[0])
+    out = {f"{k}_s": round(float(np.median(v)), 4) for k, v in times.items()}
+    if len(devices) > 1:
+        unshared = jax.jit(replicated(step(2), mesh))
+        same = [np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(
+            jax.tree_util.tree_leaves(runs["online_512_parts2_shared"](params, opt_state, state, proxies, key)),
+            jax.tree_util.tree_leaves(unshared(params, opt_state, state, proxies, key)))]
+        out["online_512_shared_equal"] = bool(all(same))
+    return out
 
 
 def query_parts(learned, params, state, proxies, repeats: int) -> dict:
@@ -132,6 +167,7 @@ def main(argv=None) -> dict:
                          args.repeats)
     t_online, c_online = timeit(lambda: online(params, opt_state, state, proxies, jax.random.PRNGKey(0)), args.repeats)
     parts = query_parts(learned, params, state, proxies, args.repeats) if args.parts else {}
+    steps = online_parts(learned, params, state, proxies, args.repeats)
     devices = jax.local_devices()
     shared = {}
     if len(devices) > 1:  # the chunks shared out over the host devices, as an episode alone runs the query
@@ -155,7 +191,7 @@ def main(argv=None) -> dict:
            "learned_query_s": round(t_learned, 3), "learned_points_per_s": round(args.proxies / t_learned),
            "learned_compile_s": round(c_learned, 1), "carving_query_s": round(t_carving, 5),
            "update_map_s": round(t_update, 4), "online_step_1024_s": round(t_online, 3),
-           "online_compile_s": round(c_online, 1), **shared, **parts,
+           "online_compile_s": round(c_online, 1), **steps, **shared, **parts,
            "load_average_before": [round(x, 2) for x in load0], "load_average_after": [round(x, 2) for x in load1]}
     print(json.dumps(res, indent=1))
     out = Path(args.out)

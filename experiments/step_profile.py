@@ -110,7 +110,8 @@ def run(args) -> dict:
            "episode_wall_s": episode_s, "compile_s": ep.compile_s,
            "step_mean_s": float(np.mean(ep.step_s[steps])), "device_call_mean_s": float(np.mean(ep.plan_s[steps])),
            "host_mean_s": float(np.mean(ep.step_s[steps] - ep.plan_s[steps])),
-           "load_episode": load_episode, "states": at, "parts": {}}
+           "load_episode": load_episode, "states": at, "parts": {},
+           "step_s": [round(float(x), 4) for x in ep.step_s], "plan_s": [round(float(x), 4) for x in ep.plan_s]}
     cfg = resolve("cpu")
     out["host_devices"] = jax.local_device_count()
     cam_s = E.Camera.from_fov(cfg.sensor_height, cfg.sensor_width, cfg.fov_y_deg)

@@ -60,6 +60,9 @@ class ImagineConfig:
       backend: an `occupancy.OccupancyBackend` (None: opacities stay as they are; `refresh` is the identity).
       online_lr: AdamW learning rate of the one online training step per refresh (learned backend; 0: none).
       online_samples: labelled proxies per online step.
+      online_parts: the online step's samples go through in this many equal parts, whose gradients are
+        added in order (`occupancy.train.make_online_train_step`); an episode alone on several host devices
+        shares the parts out among them. The parts, not the devices, fix the arithmetic.
       budget: proxies whose occupancy is recomputed per refresh (None: all).
       trust_carving: carved-free proxies never seen as surface get opacity 0.
       fog: opacity in [0, 0.5] of the proxies with no carving evidence (0: none).
@@ -77,6 +80,7 @@ class ImagineConfig:
     backend: OccupancyBackend | None = None
     online_lr: float = 0.0
     online_samples: int = 512
+    online_parts: int = 2
     budget: int | None = None
     trust_carving: bool = True
     fog: float = 0.15
@@ -88,6 +92,8 @@ class ImagineConfig:
 
     def __post_init__(self):
         check_rules(self.fog, self.budget, self.online_lr, self.online_samples)
+        if int(self.online_parts) < 1:
+            raise ValueError(f"online_parts must be >= 1, got {self.online_parts}")
         if int(self.surface_gaussians) < 0:
             raise ValueError(f"surface_gaussians must be >= 0, got {self.surface_gaussians}")
         if self.online_lr > 0 and getattr(self.backend, "name", None) != "learned":
@@ -192,7 +198,8 @@ def refresh(cfg: ImagineConfig, g: Gaussians, belief: Belief, key) -> tuple[Gaus
         return g, belief
     if cfg.online_lr > 0:
         step = make_online_train_step(cfg.backend.graphdef, cfg.backend.cfg, optimizer(cfg),
-                                      n_samples=cfg.online_samples)
+                                      n_samples=cfg.online_samples, parts=cfg.online_parts,
+                                      axis=cfg.backend.share_axis)
         params, opt_state, loss = step(params, opt_state, m, g.means, key)
     n = g.means.shape[0]
     seen = m.seen_at > 0

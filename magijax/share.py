@@ -3,7 +3,8 @@
 A single episode on a CPU split into host devices (`config.use_host_devices`) runs replicated over the
 'views' axis of its mesh (`explore.episode_mesh`): every device holds the same state and computes the same
 step. The loops whose iterations are independent (the search's renders, `planner.map_compacted`; the
-occupancy query's chunks, `occupancy.model.predict_logits`) are shared out with `share_out`: device d does
+occupancy query's chunks, `occupancy.model.predict_logits`; the online training step's parts,
+`occupancy.train.make_online_train_step`) are shared out with `share_out`: device d does
 iterations d, d + D, ... and the results are gathered over the axis, so every device ends with all of them.
 Each iteration is the same computation wherever it runs: the result equals the same program without the
 sharing on the same devices, bit for bit (tests/test_share.py). (Against one device the gains of a search
@@ -11,7 +12,8 @@ can differ in the last bit, as between any two device counts: docs/batching.md.)
 
 The replicas must compute the same bits for the loops' trip counts to agree, so this is for CPUs
 (`explore.view_lanes`). A shared loop goes through a `while_loop` with a per-device trip count, which
-reverse-mode autodiff does not differentiate: share queries, not training steps.
+reverse-mode autodiff does not differentiate: share the loop of gradients (each iteration takes its own),
+not a loop that a gradient would go through.
 """
 
 from __future__ import annotations

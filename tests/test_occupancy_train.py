@@ -107,6 +107,29 @@ def test_online_step_learns_carving_labels_inside_jit():
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_online_step_in_parts_adds_up_to_the_whole_batch():
+    """The samples in 2 or 3 parts (the last padded with weight-0 samples): the same loss and gradient as
+    one part, up to float32 rounding (plain SGD at rate 1, so the parameter change is the gradient)."""
+    graphdef, params = init_model(TINY, seed=3)
+    opt = optax.sgd(1.0)
+    state, proxies = plane_map()
+    key = jax.random.PRNGKey(5)
+    runs = {k: jax.jit(T.make_online_train_step(graphdef, TINY, opt, n_samples=40, parts=k))(
+        params, opt.init(params), state, proxies, key) for k in (1, 2, 3)}
+    whole = jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda a, b: a - b, runs[1][0], params))
+    assert float(runs[1][2]) > 0.1
+    for k in (2, 3):
+        np.testing.assert_allclose(float(runs[k][2]), float(runs[1][2]), rtol=1e-6)
+        got = jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda a, b: a - b, runs[k][0], params))
+        for a, b, p in zip(got, whole, jax.tree_util.tree_leaves(params)):
+            # the change is read off float32 parameters: a few ulps of the parameters' size, besides rounding
+            ulp = 4 * np.finfo(np.float32).eps * float(np.max(np.abs(np.asarray(p))))
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4,
+                                       atol=ulp + 1e-6 * float(np.max(np.abs(np.asarray(b)))))
+    with pytest.raises(ValueError, match="parts"):
+        T.make_online_train_step(graphdef, TINY, opt, parts=0)
+
+
 def test_run_state_round_trip_and_mismatch(tmp_path):
     graphdef, params = init_model(TINY, seed=2)
     opt = optax.adamw(1e-3)

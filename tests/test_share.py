@@ -1,6 +1,6 @@
 """Two host devices, in one subprocess (`XLA_FLAGS=--xla_force_host_platform_device_count=2`): episodes sharded
 over them against one device, and one episode's loops shared over them (`magijax.share`: the search's renders,
-the occupancy query's chunks) against the same program unshared, bit for bit."""
+the occupancy query's chunks, the online training step's parts) against the same program unshared, bit for bit."""
 
 import json
 import os
@@ -56,6 +56,16 @@ TWO_DEVICES = textwrap.dedent("""
     f = lambda axis: split(lambda q: M.predict_logits(graphdef, params, TINY, points, valid, cams, cam_valid, q,
                                                       axis=axis))
     out["logits"] = bool(np.array_equal(np.asarray(f(None)(q)), np.asarray(f("views")(q))))
+    # the online training step in 3 parts (the last padded), shared out over the two devices
+    import optax
+    from magijax.occupancy.train import make_online_train_step
+    from test_occupancy_train import plane_map
+    state, proxies = plane_map()
+    opt = optax.adamw(1e-3)
+    step = lambda axis: split(lambda p, o, k: make_online_train_step(graphdef, TINY, opt, n_samples=40, parts=3,
+                                                                      axis=axis)(p, o, state, proxies, k))
+    runs = [jax.tree_util.tree_leaves(step(a)(params, opt.init(params), jax.random.PRNGKey(2))) for a in (None, "views")]
+    out["online"] = all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(*runs))
     print(json.dumps(out))
 """)
 
@@ -78,13 +88,14 @@ def test_sharded_over_two_devices_equals_one_device(two_devices):
         np.testing.assert_allclose(a[2], b[2], rtol=1e-6)
 
 
-def test_two_devices_share_the_renders_and_the_query_chunks_bit_for_bit(two_devices):
+def test_two_devices_share_the_renders_query_chunks_and_online_parts_bit_for_bit(two_devices):
     out = two_devices
     assert out["share_out"] == [[0.0, 10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 0.0, 0.0],
                                 [[i, i] for i in range(7)] + [[0, 0], [0, 0]]]
     for per_batch in (1, 2):
         assert out[f"compacted_{per_batch}"] == [[0.0, 0.0, 4.0, 9.0, 0.0, 25.0]] * 2
     assert out["logits"]
+    assert out["online"]
 
 
 def test_view_lanes_give_an_episode_alone_every_device():

@@ -55,7 +55,8 @@ class OccupancyBackend:
       name: one of `BACKENDS`.  cfg, graphdef: the network (``learned`` only).
       rule: carving conflict rule (``carving``).  chunk: queries per chunk (``learned``; None = cfg.chunk).
       share_axis: a `jax.shard_map` mesh axis the queries run replicated over, whose devices share out the
-        chunks (``learned``; `model.predict_logits`); None: none. Set by `explore` for an episode alone.
+        chunks (``learned``; `model.predict_logits`), and `imagine.refresh` the online step's parts; None:
+        none. Set by `explore` for an episode alone.
     """
 
     name: str

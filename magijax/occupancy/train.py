@@ -32,6 +32,7 @@ import numpy as np
 import optax
 from flax import nnx
 
+from .. import share
 from ..version import code_version
 from . import features as F
 from .mapping import EVIDENCE_CLASSES, MapState, carving_labels, carving_probability, evidence_class, model_inputs
@@ -405,7 +406,8 @@ def train(graphdef, params, cfg: OccupancyConfig, tcfg: TrainConfig, train_data:
 
 
 def make_online_train_step(graphdef, cfg: OccupancyConfig, optimizer: optax.GradientTransformation,
-                           n_samples: int = 1024, rule: str = "surface_wins"):
+                           n_samples: int = 1024, rule: str = "surface_wins", parts: int = 2,
+                           axis: str | None = None):
     """A pure ``online_train_step(params, opt_state, map_state, proxies, key) -> (params, opt_state, loss)``.
 
     Self-supervised labels from the map's carving counts (`mapping.carving_labels`: surface 1, free 0,
@@ -415,13 +417,22 @@ def make_online_train_step(graphdef, cfg: OccupancyConfig, optimizer: optax.Grad
     hidden from the model (it *is* the label): the step teaches the geometry-only mode, which is what carries
     over to the proxies that have no evidence yet. With no labelled proxy yet, the loss is 0 and
     parameters and optimizer state come back unchanged.
-    Usable inside jit / scan; ``proxies: [N, 3]`` world points of the map's carving counters.
-    """
 
-    def loss_fn(params, points, valid, cams, cam_valid, queries, hash_points, labels, weights):
+    The samples go through in ``parts`` (static) equal parts, padded with weight-0 samples: each part's
+    loss and gradient (its share of the weighted sum over all samples) is one computation, and the parts'
+    results are added in order, part 0 first. ``axis``: a `jax.shard_map` mesh axis this runs replicated
+    over; its devices then share out the parts (`share.share_out`), with the same result bit for bit; the
+    number of parts, not of devices, fixes the arithmetic. Usable inside jit / scan; ``proxies: [N, 3]``
+    world points of the map's carving counters.
+    """
+    parts = int(parts)
+    if parts < 1:
+        raise ValueError(f"parts must be >= 1, got {parts}")
+
+    def part_loss(params, points, valid, cams, cam_valid, queries, hash_points, labels, weights, total):
         logits = predict_logits(graphdef, params, cfg, points, valid, cams, cam_valid, queries,
                                 hash_points=hash_points)
-        return bce_with_logits(logits, labels, weights)
+        return jnp.sum(optax.sigmoid_binary_cross_entropy(logits, labels) * weights) / total
 
     def online_train_step(params, opt_state, map_state: MapState, proxies, key):
         labels, known = carving_labels(map_state.n_free, map_state.n_surface, rule)
@@ -435,9 +446,30 @@ def make_online_train_step(graphdef, cfg: OccupancyConfig, optimizer: optax.Grad
         _, i_free = jax.lax.top_k(jnp.where(free, 1.0 + u, u - 2.0), m - m // 2)
         idx = jnp.concatenate([i_occ, i_free])
         w = known[idx].astype(jnp.float32)
+        y = labels[idx]
         points, valid, cams, cam_valid, queries, hash_points = model_inputs(map_state, jnp.asarray(proxies)[idx])
-        loss, grads = jax.value_and_grad(loss_fn)(params, points, valid, cams, cam_valid, queries, hash_points,
-                                                  labels[idx], w)
+        total = jnp.maximum(jnp.sum(w), 1.0)  # the weighted mean's denominator, over all parts
+        size = -(-m // parts)
+        pad = parts * size - m
+        if pad:
+            queries = jnp.concatenate([queries, jnp.zeros((pad, 3), queries.dtype)])
+            y, w = jnp.concatenate([y, jnp.zeros((pad,), y.dtype)]), jnp.concatenate([w, jnp.zeros((pad,), w.dtype)])
+
+        def one(i):
+            cut = lambda a: jax.lax.dynamic_slice_in_dim(a, i * size, size)  # noqa: E731
+            return jax.value_and_grad(part_loss)(params, points, valid, cams, cam_valid, cut(queries),
+                                                 hash_points, cut(y), cut(w), total)
+
+        if parts == 1:
+            loss, grads = one(0)
+        else:
+            if share.axis_devices(axis) > 1:
+                each = share.share_out(one, parts, parts, axis)
+            else:
+                each = jax.lax.map(one, jnp.arange(parts, dtype=jnp.int32))
+            loss, grads = jax.tree_util.tree_map(lambda x: x[0], each)
+            for k in range(1, parts):  # a fixed order of the parts' sums
+                loss, grads = jax.tree_util.tree_map(lambda a, x: a + x[k], (loss, grads), each)
         updates, new_opt = optimizer.update(grads, opt_state, params)
         new_params = optax.apply_updates(params, updates)
         any_known = jnp.any(known)
