@@ -5,6 +5,9 @@
     python experiments/benchmark.py --quick              # 2 test scenes, start 0, 10 steps, tiny preset (minutes)
     python experiments/benchmark.py --full --ray auto    # starts 0-4 (the paper's five), on a cluster
     python experiments/benchmark.py --table-only         # tables and figure from the committed result file
+    python experiments/benchmark.py --table-only --results docs/results/benchmark_dev_online_parts.json \
+        --scenes castle_60m,arras_belfry --compare docs/results/imagination_dev.json:magician
+                                          # two scenes' tables (printed only), paired with another file's episodes
     python experiments/benchmark.py --split dev --scenes vizdoom_my_way_home,openarena_oa_dm4 --agent wheeled \
         --results docs/results/benchmark_indoor_wheeled.json   # the indoor setting, wheeled robot
 
@@ -38,8 +41,8 @@ from magijax.config import add_arguments, config_from, enable_compilation_cache,
 from magijax.grid import add_grid_arguments, index_list, positive_int, run_grid_from, script_main
 from magijax.policies import POLICIES
 from magijax.scene import SPLITS, find_scene, load_scene
-from magijax.summary import (compact, completeness_table, load_results, paired_table, plot_curves, policy_table,
-                             save_results, select, update_page)
+from magijax.summary import (compact, compare_table, compare_with, completeness_table, load_results, paired_table,
+                             plot_curves, policy_table, save_results, select, update_page)
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
@@ -61,8 +64,9 @@ def scene_paths(names, scenes_dir) -> list[str]:
         raise SystemExit(f"benchmark.py: error: {e} (give --scenes-dir)") from None
 
 
-def report(rows, meta, policies, scenes, fig_path: Path | None) -> str:
-    """The Markdown of a benchmark result: tables, then the figure's link."""
+def report(rows, meta, policies, scenes, fig_path: Path | None, compare=()) -> str:
+    """The Markdown of a benchmark result: tables, the paired differences against the same episodes of other
+    result files (``compare``: ``FILE:POLICY`` specs, `summary.compare_with`), then the figure's link."""
     names = [Path(s).stem for s in scenes]
     indoor = [s for s in names if any(r.get("comp_pct") is not None for r in select(rows, scene=s))]
     out = [f"Command: `{meta.get('command', '?')}`  ", f"Preset `{meta.get('preset')}`, {meta.get('steps')} steps, "
@@ -71,6 +75,10 @@ def report(rows, meta, policies, scenes, fig_path: Path | None) -> str:
            "mean ± std over pairs:", "", paired_table(rows, "magician", [p for p in policies if p != "magician"], names)]
     if indoor:
         out += ["", "Indoor scenes, MP3D-style completeness (5 cm):", "", completeness_table(rows, policies, indoor)]
+    if compare:
+        comps = [compare_with(select(rows, policy=spec.rpartition(":")[2]), spec) for spec in compare]
+        out += ["", "Paired against the same episodes (scene, start, seed) of other result files, the same policy "
+                "(this run - that one):", "", compare_table(comps)]
     if fig_path is not None:
         out += ["", f"Figure: `{fig_path.relative_to(ROOT) if fig_path.is_relative_to(ROOT) else fig_path}`"]
     return "\n".join(out)
@@ -95,12 +103,12 @@ def plot_example(path: Path, example: dict, scenes_dir) -> None:
     plot_trajectory(path, surface_samples(scene, 20_000), np.asarray(example["c2w"]), title, box=scene.camera_box)
 
 
-def write_outputs(rows, meta, results: Path, fig: Path, policies, scenes, scenes_dir=None) -> str:
+def write_outputs(rows, meta, results: Path, fig: Path, policies, scenes, scenes_dir=None, compare=()) -> str:
     groups = {p: select(rows, policy=p) for p in policies}
     plot_curves(fig, groups, f"{meta.get('split')} split: coverage (mean ± std over episodes)")
     if meta.get("example"):
         plot_example(fig.with_name(fig.name.replace("_coverage", "_trajectory")), meta["example"], scenes_dir)
-    text = report(rows, meta, policies, scenes, fig)
+    text = report(rows, meta, policies, scenes, fig, compare)
     results.with_suffix(".md").write_text(text + "\n")
     update_page(DOCS / "benchmarks.md", results.stem, text)
     return text
@@ -120,6 +128,9 @@ def main(argv=None):
     ap.add_argument("--out", default=None, help="grid folder (default runs/<results name>)")
     ap.add_argument("--results", default=None, help="result file (default docs/results/benchmark_<split>.json)")
     ap.add_argument("--table-only", action="store_true", help="tables and figure from --results, run nothing")
+    ap.add_argument("--compare", action="append", default=[], metavar="RESULTS.json:POLICY",
+                    help="paired differences of this run's POLICY episodes against the same episodes of a result "
+                         "file of this script or of experiments/imagination.py (repeatable)")
     add_grid_arguments(ap)
     add_arguments(ap)
     ap.set_defaults(preset=None)
@@ -138,7 +149,11 @@ def main(argv=None):
     policies = [p for p in args.policies.split(",") if p]
     if args.table_only:
         rows, meta = load_results(results)
-        print(write_outputs(rows, meta, results, fig, meta["policies"], meta["scenes"], args.scenes_dir))
+        if args.scenes:  # the tables of these scenes only, printed; nothing is written
+            names = args.scenes.split(",")
+            print(report(select(rows, scene=tuple(names)), meta, meta["policies"], names, None, args.compare))
+            return
+        print(write_outputs(rows, meta, results, fig, meta["policies"], meta["scenes"], args.scenes_dir, args.compare))
         return
     names = args.scenes.split(",") if args.scenes else (
         list(SPLITS["test"]) + list(SPLITS["dev"]) if args.split == "all" else list(SPLITS[args.split]))
@@ -160,7 +175,7 @@ def main(argv=None):
             "starts": starts, "policies": policies, "scenes": [Path(s).stem for s in scenes],
             "overrides": fields, "devices": sorted({r["devices"] for r in rows}), "example": example_of(records)}
     meta = save_results(results, rows, meta)
-    print(write_outputs(rows, meta, results, fig, policies, meta["scenes"], args.scenes_dir))
+    print(write_outputs(rows, meta, results, fig, policies, meta["scenes"], args.scenes_dir, args.compare))
     print(f"\nwrote {results}, {results.with_suffix('.md')} and {fig}")
 
 

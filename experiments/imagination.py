@@ -55,7 +55,7 @@ from magijax.occupancy.mapping import carving_probability, evidence_class
 from magijax.scene import SPLITS, load_scene
 from magijax.sensor import backproject_each, capture_depth, segment_hits_mesh
 from magijax.splat import DEFAULT_MODE, render
-from magijax.summary import load_results, machine, paired, select, update_page
+from magijax.summary import compare_table, compare_with, machine, update_page
 from magijax.truth import mesh_occupancy
 from magijax.version import code_version
 
@@ -302,13 +302,7 @@ def table(summary: dict) -> str:
     eps_fin = np.mean([e["final"] for e in summary["episodes"]]) if summary["episodes"] else float("nan")
     if summary.get("compare"):
         lines += ["", f"These episodes: AUC {eps_auc:.3f}, final coverage {eps_fin:.3f}. Paired against the same "
-                  "scenes and starts (this run - that one):", "",
-                  "| against | pairs | their AUC / final | AUC (pp) | final coverage (pp) | this run higher AUC |",
-                  "|---|---|---|---|---|---|"]
-        for c in summary["compare"]:
-            lines.append(f"| {c['against']} | {c['pairs']} | {c['theirs_auc']:.3f} / {c['theirs_final']:.3f} | "
-                         f"{c['auc_pp']:+.1f} ± {c['auc_sd']:.1f} | {c['final_pp']:+.1f} ± {c['final_sd']:.1f} | "
-                         f"{c['higher_auc']} of {c['pairs']} |")
+                  "scenes and starts (this run - that one):", "", compare_table(summary["compare"])]
     lines += ["", f"Episodes with a stall: {sum(e['stall_steps'] > 0 for e in eps)} of {len(eps)}; stall steps "
               f"per episode {np.mean([e['stall_steps'] for e in eps]):.1f}; rho over moves "
               f"{np.nanmean([e['rho_moves'] for e in eps]):.2f}, over candidates (median of steps, mean of "
@@ -324,33 +318,12 @@ def table(summary: dict) -> str:
 
 
 def comparisons(summary: dict, specs: list[str]) -> list[dict]:
-    """Paired differences (pp, `summary.paired`) of the probed episodes against the same (scene, start, seed)
-    episodes of benchmark result files (`experiments/benchmark.py`'s ``--results``) or of this script's
+    """Paired differences (pp, `summary.compare_with`) of the probed episodes against the same (scene, start,
+    seed) episodes of benchmark result files (`experiments/benchmark.py`'s ``--results``) or of this script's
     ``--results``: each spec is ``FILE:POLICY``. The probe runs seed = start, as the benchmark does."""
-    def as_rows(episodes, policy):
-        return [dict(scene=e["scene"], start=e["start"], seed=e.get("seed", e["start"]), auc=e["auc"],
-                     final_coverage=e["final"], policy=policy) for e in episodes]
-
-    ours = as_rows(summary["episodes"], summary["policy"])
-    out = []
-    for spec in specs:
-        path, _, policy = spec.rpartition(":")
-        data = json.loads(Path(path).read_text())
-        if "stall_steps" in (data.get("episodes") or [{}])[0]:  # a summary of this script
-            rows = as_rows(data["episodes"], data["policy"])
-        else:
-            rows, _ = load_results(path)
-        theirs = select(rows, policy=policy)
-        auc, fin = paired(ours, theirs, "auc"), paired(ours, theirs, "final_coverage")
-        if not auc["n"]:
-            raise ValueError(f"{spec}: no {policy} episode of the probed scenes and starts")
-        keys = {(r["scene"], r["start"], r["seed"]) for r in ours}
-        matched = [r for r in theirs if (r["scene"], r["start"], r["seed"]) in keys]
-        out.append(dict(against=spec, pairs=auc["n"], auc_pp=100 * auc["mean"], auc_sd=100 * auc["std"],
-                        final_pp=100 * fin["mean"], final_sd=100 * fin["std"], higher_auc=auc["wins"],
-                        theirs_auc=float(np.mean([r["auc"] for r in matched])),
-                        theirs_final=float(np.mean([r["final_coverage"] for r in matched]))))
-    return out
+    ours = [dict(scene=e["scene"], start=e["start"], seed=e.get("seed", e["start"]), auc=e["auc"],
+                 final_coverage=e["final"], policy=summary["policy"]) for e in summary["episodes"]]
+    return [compare_with(ours, spec) for spec in specs]
 
 
 def figure(records: list[dict], ceilings: dict, path: Path) -> None:

@@ -110,6 +110,46 @@ def paired(a_rows, b_rows, metric: str) -> dict:
     return {"mean": m, "std": s, "n": len(d), "wins": int(sum(x > 0 for x in d))}
 
 
+def episode_rows(path) -> list[dict]:
+    """The episode rows of a result file: a grid's (`save_results`: `experiments/benchmark.py`, `ablate.py`)
+    or the summary of `experiments/imagination.py` (its episodes as rows: its policy, seed = start, ``final``
+    as ``final_coverage``)."""
+    data = json.loads(Path(path).read_text())
+    episodes = data.get("episodes") if isinstance(data, dict) else None
+    if episodes and "stall_steps" in episodes[0]:
+        return [dict(scene=e["scene"], start=e["start"], seed=e.get("seed", e["start"]), auc=e["auc"],
+                     final_coverage=e["final"], policy=data["policy"]) for e in episodes]
+    return load_results(path)[0]
+
+
+def compare_with(ours, spec: str) -> dict:
+    """Paired differences (pp) of the episodes ``ours`` against the same (scene, start, seed) episodes of
+    ``spec = "FILE:POLICY"`` (the policy's rows of that result file, `episode_rows`): pairs, AUC and final
+    coverage ± std, how many of ours have the higher AUC, and the means of their matched episodes."""
+    path, _, policy = spec.rpartition(":")
+    theirs = select(episode_rows(path), policy=policy)
+    auc, fin = paired(ours, theirs, "auc"), paired(ours, theirs, "final_coverage")
+    if not auc["n"]:
+        raise ValueError(f"{spec}: no {policy} episode of these scenes and starts")
+    keys = {_key(r) for r in ours}
+    matched = [r for r in theirs if _key(r) in keys]
+    return dict(against=spec, pairs=auc["n"], auc_pp=100 * auc["mean"], auc_sd=100 * auc["std"],
+                final_pp=100 * fin["mean"], final_sd=100 * fin["std"], higher_auc=auc["wins"],
+                theirs_auc=float(np.mean([r["auc"] for r in matched])),
+                theirs_final=float(np.mean([r["final_coverage"] for r in matched])))
+
+
+def compare_table(comparisons, who: str = "this run") -> str:
+    """Markdown of `compare_with` results, one row each."""
+    lines = [f"| against | pairs | their AUC / final | AUC (pp) | final coverage (pp) | {who} higher AUC |",
+             "|---|---|---|---|---|---|"]
+    for c in comparisons:
+        lines.append(f"| {c['against']} | {c['pairs']} | {c['theirs_auc']:.3f} / {c['theirs_final']:.3f} | "
+                     f"{c['auc_pp']:+.1f} ± {c['auc_sd']:.1f} | {c['final_pp']:+.1f} ± {c['final_sd']:.1f} | "
+                     f"{c['higher_auc']} of {c['pairs']} |")
+    return "\n".join(lines)
+
+
 def pm_pp(p: dict) -> str:
     """A `paired` result in percentage points: ``+mean ± std`` (the mean alone for one pair)."""
     return f"{100 * p['mean']:+.1f}" + (f" ± {100 * p['std']:.1f}" if p["n"] > 1 else "")

@@ -92,6 +92,25 @@ def test_statistics_against_known_values():
     assert d["n"] == 4 and np.isclose(d["mean"], 0.15) and np.isclose(d["std"], np.std([0.1, 0.2] * 2, ddof=1))
 
 
+def test_comparison_against_result_files_of_both_kinds(tmp_path):
+    """`summary.compare_with` pairs episodes with a grid result file and with an imagination.py summary (its
+    ``final`` read as final coverage, seed = start); only the same (scene, start, seed) count."""
+    from magijax.summary import compare_table, compare_with
+    ours = [dict(scene="a", start=k, seed=k, policy="magician", auc=0.5 + 0.1 * k, final_coverage=0.8) for k in (0, 1)]
+    grid = [dict(r, auc=r["auc"] - 0.02, final_coverage=0.7) for r in ours] + [dict(ours[0], scene="b", auc=0.0)]
+    save_results(tmp_path / "grid.json", grid, {"command": "x"})
+    probe = {"policy": "magician", "episodes": [dict(scene="a", start=1, final=0.9, auc=0.7, stall_steps=0)]}
+    (tmp_path / "probe.json").write_text(json.dumps(probe))
+    c = compare_with(ours, f"{tmp_path / 'grid.json'}:magician")
+    assert c["pairs"] == 2 and np.isclose(c["auc_pp"], 2.0) and np.isclose(c["final_pp"], 10.0) and c["higher_auc"] == 2
+    assert np.isclose(c["theirs_auc"], 0.53) and np.isclose(c["theirs_final"], 0.7)
+    c2 = compare_with(ours, f"{tmp_path / 'probe.json'}:magician")
+    assert c2["pairs"] == 1 and np.isclose(c2["auc_pp"], -10.0) and np.isclose(c2["final_pp"], -10.0)
+    assert "| 2 | 0.530 / 0.700 | +2.0 ± 0.0 | +10.0 ± 0.0 | 2 of 2 |" in compare_table([c])
+    with pytest.raises(ValueError, match="no greedy episode"):
+        compare_with(ours, f"{tmp_path / 'grid.json'}:greedy")
+
+
 def test_ablation_tables_recompute_from_rows():
     """ablate.tables: each N_b x N_d cell is the mean of its rows over the (scene, start) blocks that finished
     every cell (a block with one cell is left out); the bound's margin is magician - greedy over pairs.
