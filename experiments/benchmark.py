@@ -5,7 +5,7 @@
     python experiments/benchmark.py --quick              # 2 test scenes, start 0, 10 steps, tiny preset (minutes)
     python experiments/benchmark.py --full --ray auto    # starts 0-4 (the paper's five), on a cluster
     python experiments/benchmark.py --table-only         # tables and figure from the committed result file
-    python experiments/benchmark.py --table-only --results docs/results/benchmark_dev_online_parts.json \
+    python experiments/benchmark.py --table-only --results docs/results/dev_rerun_online_parts.json \
         --scenes castle_60m,arras_belfry --compare docs/results/imagination_dev.json:magician
                                           # two scenes' tables (printed only), paired with another file's episodes
     python experiments/benchmark.py --split dev --scenes vizdoom_my_way_home,openarena_oa_dm4 --agent wheeled \
