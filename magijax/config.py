@@ -78,6 +78,9 @@ class ExploreConfig:
     look_first: str = _f("indoor", "look before moving: proxies no view has seen are obstacles to every move "
                          "(rotations stay free): for the drone in indoor scenes, always or never (authors: never)",
                          choices=("indoor", "always", "never"))
+    look_first_seen: str = _f("frustum", "what look_first counts as looked at: a proxy inside some view's frustum, "
+                              "or one with carving evidence (carved free or seen as surface: space seen only "
+                              "behind a surface then blocks too)", choices=("frustum", "evidence"))
     agent: str = _f("drone", "action space: the drone pose grid, or the wheeled robot (forward / turn +-10 deg, "
                     "camera 1.25 m above the floor below the start)", choices=("drone", "wheeled"))
     wheel_forward: float = _f(0.065, "wheeled robot: forward step, metres (the paper's 6.5 cm)")

@@ -47,7 +47,7 @@ from .gaussians import Gaussians, radii_from_knn, sample_proxies
 from .metrics import CoverageTracker, auc as auc_of, completeness
 from .occupancy.backends import default_checkpoint, load_backend
 from .occupancy.model import read_checkpoint_info
-from .occupancy.mapping import init_map
+from .occupancy.mapping import carving_evidence, init_map
 from .planner import PlannerConfig, PlanState
 from .policies import (PLANNING_POLICIES, check_policy, frontier_action, make_plan_step, proxy_neighbours,
                        random_action)
@@ -164,13 +164,14 @@ class Task:
     horizon: jax.Array    # N_d (greedy 1)
     n_f: jax.Array        # N_f: planned moves executed before the next plan (greedy 1)
     look_first: jax.Array  # bool: the proxies no view has seen are obstacles (config look_first)
+    look_evidence: jax.Array  # bool: with look_first, so are those with no carving evidence (look_first_seen)
     active: jax.Array     # False for the padding episodes of a batch (they compute nothing)
 
 
 # ExploreConfig fields that are run-time values of a batch (in `Task`) or host-only (the coverage samples):
 # episodes that differ only in these can share a lockstep batch
 RUN_TIME_FIELDS = ("n_beams", "horizon", "replan_every", "safety_radii", "tolerance_radii", "n_samples",
-                   "wheel_forward", "look_first")
+                   "wheel_forward", "look_first", "look_first_seen")
 
 
 def decision_kind(policy: str) -> str:
@@ -229,9 +230,11 @@ def observe_view(st: _Statics, agent: Agent, task: Task, c2w, depth) -> Agent:
 
 def blocking(agent: Agent, task: Task) -> jax.Array:
     """``[N]`` bool: the proxies that are obstacles whatever their opacity: with ``task.look_first`` those no
-    view has seen (``map.seen_at == 0``), so the agent moves only through space it has looked at; none
-    otherwise."""
-    return task.look_first & (agent.belief.map.seen_at == 0)
+    view has seen (``map.seen_at == 0``), so the agent moves only through space it has looked at, and with
+    ``task.look_evidence`` also those with no carving evidence (seen only behind a surface); none otherwise."""
+    m = agent.belief.map
+    _, _, unknown = carving_evidence(m.n_free, m.n_surface)
+    return task.look_first & ((m.seen_at == 0) | (task.look_evidence & unknown))
 
 
 def plan(st: _Statics, agent: Agent, task: Task, key):
@@ -411,7 +414,8 @@ def _setup(scene: Scene, cfg: ExploreConfig, policy: str, seed: int, start: int 
                 safety=jnp.float32(cfg.safety_radii * unit),
                 max_range=jnp.float32(DEFAULT_MAX_RANGE_FRACTION * scene.scale), neighbours=jnp.asarray(neighbours),
                 n_beams=jnp.int32(nb), horizon=jnp.int32(nh), n_f=jnp.int32(nf),
-                look_first=jnp.asarray(looks_first(cfg, scene)), active=jnp.ones((), bool))
+                look_first=jnp.asarray(looks_first(cfg, scene)),
+                look_evidence=jnp.asarray(cfg.look_first_seen == "evidence"), active=jnp.ones((), bool))
     map0 = init_map(cfg.surface_capacity, CAMERA_HISTORY, cfg.n_proxies, scene.scene_box,
                     points_per_view=cfg.points_per_view, seed=seed)
     agent = Agent(gaussians=Gaussians.from_proxies(proxies, np.full(len(proxies), 0.5, np.float32), radii=radii),

@@ -65,32 +65,43 @@ def test_episode_is_deterministic_for_a_seed():
 def test_looking_before_moving_keeps_every_move_clear_of_space_never_seen():
     """``look_first`` (on in indoor scenes by default): every move the agent tries passes farther than the
     safety radius from every proxy no view had seen when it decided (float64 distances to the segment), unless
-    it had flown that move before; with ``never`` the same compiled program runs (a run-time setting)."""
+    it had flown that move before; with ``look_first_seen = "evidence"`` also from every proxy with no carving
+    evidence; with ``never`` the same compiled program runs (run-time settings)."""
     spec = dict(scene="vizdoom_my_way_home", policy="magician", seed=4, start=1, occupancy="oracle", n_beams=2,
                 horizon=2)
-    log = []
 
-    def probe(t, setups, agents, tasks):
-        a = jax.device_get(jax.tree_util.tree_map(lambda x: x[0], agents))
-        assert bool(jax.device_get(tasks.look_first)[0])  # the rule is on for the drone in this indoor scene
-        log.append((bool(a.moving), np.asarray(a.move, np.float64), np.asarray(a.belief.map.seen_at) == 0,
-                    np.asarray(a.gaussians.means, np.float64), float(jax.device_get(tasks.safety)[0])))
+    def clear_of(rule_spec, evidence):
+        log = []
 
-    ep = explore_batch([spec], 8, "tiny", probe=probe)[0]
+        def probe(t, setups, agents, tasks):
+            a = jax.device_get(jax.tree_util.tree_map(lambda x: x[0], agents))
+            assert bool(jax.device_get(tasks.look_first)[0])  # the rule is on for the drone in this indoor scene
+            m = a.belief.map
+            blocks = (np.asarray(m.seen_at) == 0) | (evidence & (np.asarray(m.n_free) == 0)
+                                                     & (np.asarray(m.n_surface) == 0))
+            log.append((bool(a.moving), np.asarray(a.move, np.float64), blocks, np.asarray(a.gaussians.means, np.float64),
+                        float(jax.device_get(tasks.safety)[0])))
+
+        ep = explore_batch([rule_spec], 8, "tiny", probe=probe)[0]
+        flown, tried = [], 0
+        for t, (moving, (p0, p1), blocks, means, safety) in enumerate(log[:-1]):
+            if not moving or np.all(p0 == p1) or any(np.allclose(m, (p0, p1)) or np.allclose(m, (p1, p0))
+                                                     for m in flown):
+                continue
+            tried += 1
+            d = p1 - p0
+            u = np.clip((means[blocks] - p0) @ d / (d @ d), 0.0, 1.0)
+            gap = np.linalg.norm(means[blocks] - (p0 + u[:, None] * d), axis=1)
+            assert np.all(gap[u > 0] >= safety * (1 - 1e-5)), t
+            if not ep.refused[t]:
+                flown.append((p0, p1))
+        return ep, tried
+
+    ep, tried = clear_of(spec, False)
     traces = {k: f._cache_size() for k, f in compiled_programs().items()}
-    flown = []
-    tried = 0
-    for t, (moving, (p0, p1), unseen, means, safety) in enumerate(log[:-1]):
-        if not moving or np.all(p0 == p1) or any(np.allclose(m, (p0, p1)) or np.allclose(m, (p1, p0)) for m in flown):
-            continue
-        tried += 1
-        d = p1 - p0
-        u = np.clip((means[unseen] - p0) @ d / (d @ d), 0.0, 1.0)
-        gap = np.linalg.norm(means[unseen] - (p0 + u[:, None] * d), axis=1)
-        assert np.all(gap[u > 0] >= safety * (1 - 1e-5)), t
-        if not ep.refused[t]:
-            flown.append((p0, p1))
-    assert tried > 0 and ep.config["look_first"] == "indoor"
+    assert tried > 0 and ep.config["look_first"] == "indoor" and ep.config["look_first_seen"] == "frustum"
+    ev, tried_ev = clear_of(dict(spec, look_first_seen="evidence"), True)
+    assert tried_ev > 0 and ev.config["look_first_seen"] == "evidence"
     never = explore_batch([dict(spec, look_first="never")], 8, "tiny")[0]
     assert never.config["look_first"] == "never"
     assert {k: f._cache_size() for k, f in compiled_programs().items()} == traces
