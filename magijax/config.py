@@ -78,7 +78,7 @@ class ExploreConfig:
     look_first: str = _f("indoor", "look before moving: proxies no view has seen are obstacles to every move "
                          "(rotations stay free): for the drone in indoor scenes, always or never (authors: never)",
                          choices=("indoor", "always", "never"))
-    look_first_seen: str = _f("frustum", "what look_first counts as looked at: a proxy inside some view's frustum, "
+    look_first_seen: str = _f("evidence", "what look_first counts as looked at: a proxy inside some view's frustum, "
                               "or one with carving evidence (carved free or seen as surface: space seen only "
                               "behind a surface then blocks too)", choices=("frustum", "evidence"))
     agent: str = _f("drone", "action space: the drone pose grid, or the wheeled robot (forward / turn +-10 deg, "

@@ -65,8 +65,8 @@ def test_episode_is_deterministic_for_a_seed():
 def test_looking_before_moving_keeps_every_move_clear_of_space_never_seen():
     """``look_first`` (on in indoor scenes by default): every move the agent tries passes farther than the
     safety radius from every proxy no view had seen when it decided (float64 distances to the segment), unless
-    it had flown that move before; with ``look_first_seen = "evidence"`` also from every proxy with no carving
-    evidence; with ``never`` the same compiled program runs (run-time settings)."""
+    it had flown that move before; with ``look_first_seen = "evidence"`` (the default) also from every proxy with
+    no carving evidence; with ``frustum`` or ``never`` the same compiled program runs (run-time settings)."""
     spec = dict(scene="vizdoom_my_way_home", policy="magician", seed=4, start=1, occupancy="oracle", n_beams=2,
                 horizon=2)
 
@@ -97,11 +97,11 @@ def test_looking_before_moving_keeps_every_move_clear_of_space_never_seen():
                 flown.append((p0, p1))
         return ep, tried
 
-    ep, tried = clear_of(spec, False)
+    ev, tried_ev = clear_of(spec, True)
     traces = {k: f._cache_size() for k, f in compiled_programs().items()}
-    assert tried > 0 and ep.config["look_first"] == "indoor" and ep.config["look_first_seen"] == "frustum"
-    ev, tried_ev = clear_of(dict(spec, look_first_seen="evidence"), True)
-    assert tried_ev > 0 and ev.config["look_first_seen"] == "evidence"
+    assert tried_ev > 0 and ev.config["look_first"] == "indoor" and ev.config["look_first_seen"] == "evidence"
+    ep, tried = clear_of(dict(spec, look_first_seen="frustum"), False)
+    assert tried > 0 and ep.config["look_first_seen"] == "frustum"
     never = explore_batch([dict(spec, look_first="never")], 8, "tiny")[0]
     assert never.config["look_first"] == "never"
     assert {k: f._cache_size() for k, f in compiled_programs().items()} == traces
