@@ -10,7 +10,8 @@ of the map's surface buffer (the wall was seen if this is small), the share of t
 point that some view had inside its frustum, the largest opacity among them, and the move's vertical part.
 Prints one row per refusal and writes them with the episode's coverage to ``--out`` (JSON). ``--inspect
 25,40`` also prints, at those steps, each move's state: illegal (the camera box), blocked by an
-imagined-occupied proxy, blocked by a never-seen proxy (an obstacle only with ``look_first`` on), else free,
+imagined-occupied proxy, blocked by a proxy not looked at (`explore.blocking`: with ``look_first`` on, never
+seen, and with ``look_first_seen = evidence`` also without carving evidence), else free,
 and how many proxies no view has seen. The test is `actions.moves_blocked` on the proxies alone: the search
 also avoids the surface Gaussians and the refused moves, and may take flown ones.
 """
@@ -27,7 +28,7 @@ from scipy.spatial import cKDTree
 
 from magijax.actions import DRONE_ACTIONS, WHEELED_ACTIONS, moves_blocked
 from magijax.config import add_arguments, overrides_from
-from magijax.explore import explore_batch
+from magijax.explore import blocking, explore_batch
 from magijax.gaussians import OCCUPIED
 from magijax.scene import load_scene
 from magijax.sensor import first_hits
@@ -61,8 +62,9 @@ def main():
             p0, p1 = task.space.position(a.pose), task.space.position(nxt)
             means, safety = log[-1]["means"], float(task.safety)
             occ = np.asarray(moves_blocked(means, log[-1]["opacity"] > OCCUPIED, p0, p1, safety))
-            uns = np.asarray(moves_blocked(means, ~log[-1]["seen"], p0, p1, safety))
-            state = ["illegal" if not o else "occupied" if b else "never seen" if u else "free"
+            unlooked = np.asarray(blocking(a, task))  # the episode's own look_first rule
+            uns = np.asarray(moves_blocked(means, unlooked, p0, p1, safety))
+            state = ["illegal" if not o else "occupied" if b else "not looked at" if u else "free"
                      for o, b, u in zip(np.asarray(ok), occ, uns)]
             names = DRONE_ACTIONS if len(state) == len(DRONE_ACTIONS) else WHEELED_ACTIONS
             print(f"step {t}: camera at {np.asarray(p0, np.float64).round(2).tolist()}, safety radius "

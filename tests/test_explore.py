@@ -112,6 +112,23 @@ def test_looking_before_moving_keeps_every_move_clear_of_space_never_seen():
     assert rule == [True, False, False, False, True, True, True, True] + [False] * 4
 
 
+def test_blocking_is_never_seen_or_without_carving_evidence_by_the_rule():
+    """`explore.blocking` on four proxies (never seen; seen, no evidence; carved free; seen as surface): off
+    blocks none, ``frustum`` the never-seen one, ``evidence`` also the one seen only behind a surface."""
+    from types import SimpleNamespace
+
+    from magijax.explore import blocking
+    m = SimpleNamespace(seen_at=jnp.array([0, 3, 3, 3]), n_free=jnp.array([0, 0, 2, 0]),
+                        n_surface=jnp.array([0, 0, 0, 1]))
+    agent = SimpleNamespace(belief=SimpleNamespace(map=m))
+    got = {(lf, ev): np.asarray(blocking(agent, SimpleNamespace(look_first=jnp.asarray(lf), look_evidence=jnp.asarray(ev))))
+           for lf in (False, True) for ev in (False, True)}
+    np.testing.assert_array_equal(got[False, False], [False] * 4)
+    np.testing.assert_array_equal(got[False, True], [False] * 4)
+    np.testing.assert_array_equal(got[True, False], [True, False, False, False])
+    np.testing.assert_array_equal(got[True, True], [True, True, False, False])
+
+
 def test_random_and_frontier_treat_blocking_proxies_as_obstacles():
     """`random_action` / `frontier_action` with ``blocking``: a transparent wall of blocking proxies across +x
     makes +x invalid for both, exactly like the same wall made opaque."""
