@@ -55,7 +55,7 @@ from magijax.occupancy.mapping import carving_probability, evidence_class
 from magijax.scene import SPLITS, load_scene
 from magijax.sensor import backproject_each, capture_depth, segment_hits_mesh
 from magijax.splat import DEFAULT_MODE, render
-from magijax.summary import compare_table, compare_with, machine, update_page
+from magijax.summary import compare_table, compare_with, machine, probe_rows, update_page
 from magijax.truth import mesh_occupancy
 from magijax.version import code_version
 
@@ -321,8 +321,7 @@ def comparisons(summary: dict, specs: list[str]) -> list[dict]:
     """Paired differences (pp, `summary.compare_with`) of the probed episodes against the same (scene, start,
     seed) episodes of benchmark result files (`experiments/benchmark.py`'s ``--results``) or of this script's
     ``--results``: each spec is ``FILE:POLICY``. The probe runs seed = start, as the benchmark does."""
-    ours = [dict(scene=e["scene"], start=e["start"], seed=e.get("seed", e["start"]), auc=e["auc"],
-                 final_coverage=e["final"], policy=summary["policy"]) for e in summary["episodes"]]
+    ours = probe_rows(summary)
     return [compare_with(ours, spec) for spec in specs]
 
 

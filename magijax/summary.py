@@ -110,15 +110,20 @@ def paired(a_rows, b_rows, metric: str) -> dict:
     return {"mean": m, "std": s, "n": len(d), "wins": int(sum(x > 0 for x in d))}
 
 
+def probe_rows(summary: dict) -> list[dict]:
+    """The episodes of an `experiments/imagination.py` summary as rows: its policy, seed = start (as the
+    probe runs them), ``final`` as ``final_coverage``."""
+    return [dict(scene=e["scene"], start=e["start"], seed=e.get("seed", e["start"]), auc=e["auc"],
+                 final_coverage=e["final"], policy=summary["policy"]) for e in summary["episodes"]]
+
+
 def episode_rows(path) -> list[dict]:
     """The episode rows of a result file: a grid's (`save_results`: `experiments/benchmark.py`, `ablate.py`)
-    or the summary of `experiments/imagination.py` (its episodes as rows: its policy, seed = start, ``final``
-    as ``final_coverage``)."""
+    or the summary of `experiments/imagination.py` (`probe_rows`)."""
     data = json.loads(Path(path).read_text())
     episodes = data.get("episodes") if isinstance(data, dict) else None
     if episodes and "stall_steps" in episodes[0]:
-        return [dict(scene=e["scene"], start=e["start"], seed=e.get("seed", e["start"]), auc=e["auc"],
-                     final_coverage=e["final"], policy=data["policy"]) for e in episodes]
+        return probe_rows(data)
     return load_results(path)[0]
 
 
