@@ -4,6 +4,8 @@
     python experiments/train_occupancy.py --smoke          # a 2-minute check of the whole pipeline
     python experiments/train_occupancy.py --evaluate checkpoints/occupancy_small   # a checkpoint on the validation
                                                            # set, by query class, against carving
+    python experiments/train_occupancy.py --views walk --procedural 200 --out checkpoints/walk/occupancy_small --docs runs/walk
+                                                           # the model trained on the agent's own walks
 
 Data: `magijax.occupancy.data` examples from the 9 training bundled scenes + procedural shapes, cached as
 npz shards under ``--cache`` (resumable); validation on the 3 held-out scenes of `data.VAL_SCENES`.
@@ -15,6 +17,7 @@ training time, validation metrics), ``docs/occupancy_loss.png`` and ``docs/occup
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -72,6 +75,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", default=str(ROOT / "checkpoints" / "occupancy_small"))
     ap.add_argument("--docs", default=str(ROOT / "docs"))
     ap.add_argument("--smoke", action="store_true", help="tiny data and 60 steps, outputs under runs/smoke")
+    ap.add_argument("--views", choices=("targets", "walk"), default="targets",
+                    help="how the examples' views are drawn (magijax.occupancy.data): targets = 1-32 random views "
+                         "looking at surface points (the shipped model); walk = the agent's own walks on the pose "
+                         "grid, up to 100 views, the closed loop's map sizes (data.WALK_DATA; checkpoints/walk)")
     ap.add_argument("--evaluate", default=None, metavar="CHECKPOINT",
                     help="only evaluate this checkpoint on the validation set (by query class) and write --eval-out")
     ap.add_argument("--eval-out", default=None, help="--evaluate: the result file (default: print only)")
@@ -87,7 +94,7 @@ def main(argv=None) -> dict:
 
     cfg = M.preset(args.preset)
     dcfg = D.DataConfig(global_points=cfg.global_points, local_k=cfg.local_k, local_scales=cfg.local_scales,
-                        downsample=cfg.downsample)
+                        downsample=cfg.downsample, **(D.WALK_DATA if args.views == "walk" else {}))
     tcfg = T.TrainConfig(steps=args.steps, batch_examples=args.batch, queries_per_example=args.queries, lr=args.lr,
                          seed=args.seed, eval_every=400 if not args.smoke else 30, eval_examples=48)
     print(f"config: {cfg}\ndata: {dcfg}\ntrain: {tcfg}\nload average at start: {load_average()}", flush=True)
@@ -125,7 +132,7 @@ def main(argv=None) -> dict:
                "history_val": history["val"], "data_config": dcfg.to_dict(), "train_config": tcfg.to_dict()}
     M.save_checkpoint(args.out, cfg, params, meta={k: results[k] for k in (
         "train_scenes", "procedural_scenes", "val_scenes", "train_examples", "steps_done", "data_wall_s",
-        "train_wall_s", "load_average_end", "machine", "shell_fraction")} | {
+        "train_wall_s", "load_average_end", "machine", "shell_fraction", "data_config")} | {
         "val": {name: summary[name]["all"] for name in summary}})
     docs = Path(args.docs)
     docs.mkdir(parents=True, exist_ok=True)
@@ -164,12 +171,20 @@ def class_table(ev: dict) -> str:
     return "\n".join(lines)
 
 
+def argv_for_record(args) -> list[str]:
+    """The flags of an --evaluate run as a command line (caches and outputs left out: they name no input)."""
+    out = ["--evaluate", str(args.evaluate), "--views", args.views]
+    if args.val_examples != 300:
+        out += ["--val-examples", str(args.val_examples)]
+    return out + (["--eval-out", "OUT"] if args.eval_out else [])
+
+
 def evaluate_only(args, D, M, T, dcfg) -> dict:
     cfg, graphdef, params, info = M.load_checkpoint(args.evaluate)
     if (cfg.global_points, cfg.local_k, cfg.local_scales, cfg.downsample) != (
             dcfg.global_points, dcfg.local_k, dcfg.local_scales, dcfg.downsample):
-        dcfg = D.DataConfig(global_points=cfg.global_points, local_k=cfg.local_k, local_scales=cfg.local_scales,
-                            downsample=cfg.downsample)
+        dcfg = dataclasses.replace(dcfg, global_points=cfg.global_points, local_k=cfg.local_k,
+                                   local_scales=cfg.local_scales, downsample=cfg.downsample)
     t0 = time.time()
     val_data = D.generate_split("val", args.val_examples, dcfg, args.cache, args.seed)
     ev = T.evaluate(graphdef, params, cfg, val_data, geometry_only=True)
@@ -177,7 +192,9 @@ def evaluate_only(args, D, M, T, dcfg) -> dict:
                       for part, m in res.items()} for name, res in ev.items()}
     text = class_table(summary)
     print(text, flush=True)
-    out = {"checkpoint": str(args.evaluate), "weights_sha256": info.get("weights_sha256"),
+    out = {"command": "python experiments/train_occupancy.py " + " ".join(argv_for_record(args)),
+           "checkpoint": str(args.evaluate), "weights_sha256": info.get("weights_sha256"),
+           "data_config": dcfg.to_dict(),
            "val_scenes": list(D.VAL_SCENES), "val_examples": int(len(val_data["queries"])),
            "wall_s": round(time.time() - t0, 1), "machine": f"{platform.machine()} {os.cpu_count()} CPUs",
            "metrics": summary, "table": text}

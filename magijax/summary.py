@@ -28,13 +28,15 @@ ROW_KEYS = ("scene", "policy", "seed", "start", "steps", "auc", "final_coverage"
 
 def compact(record: dict, **labels) -> dict:
     """The row of one grid record (a result file's content): `ROW_KEYS`, the settings that differ from a
-    plain run are in ``labels`` (e.g. ``cell="N_b=5 N_d=10"``), and the config fields an ablation varies."""
+    plain run are in ``labels`` (e.g. ``cell="N_b=5 N_d=10"``), the config fields an ablation varies and the
+    learned model's weights (``checkpoint``: their sha256; None for the other backends)."""
     row = {k: record.get(k) for k in ROW_KEYS}
     cfg = record.get("config", {})
     row["config"] = {k: cfg.get(k) for k in ("n_beams", "horizon", "replan_every", "n_proxies", "occupancy_budget",
                                              "occupancy", "fog", "trust_carving", "fade_seen_through",
                                              "mark_sensor_depth", "keep_hidden", "surface_share", "agent",
                                              "wheel_forward", "look_first", "look_first_seen", "unknown_from_model")}
+    row["checkpoint"] = (record.get("checkpoint") or {}).get("weights_sha256")  # the learned model's weights
     row.update(labels)
     return row
 

@@ -38,6 +38,40 @@ def test_examples_are_consistent(tiny_data):
     assert len(pts) > 0 and np.abs(pts).max() < 3.0
 
 
+def test_walk_views_are_single_legal_moves_of_the_agents_pose_grid():
+    """"walk" examples: every view is a pose of the scene's drone grid (the JAX action space's own c2w), each
+    next pose is one of the ten moves from the last (or the same pose: no legal move), every visited cell
+    centre is clear of geometry, and the carving tolerance is explore's rule (2 median proxy radii)."""
+    from magijax.actions import DronePose, scene_action_space
+    from magijax.gaussians import radii_from_knn, sample_proxies
+
+    task = D.procedural_task("towers", 3)
+    space = scene_action_space(task.scene)
+    rng = np.random.default_rng(1)
+    c2w = D.walk_views(task, 40, rng)
+    lim = np.asarray(space.limits)
+    grid = np.stack(np.meshgrid(*[np.arange(k) for k in lim], indexing="ij"), -1).reshape(-1, 5)
+    table = np.asarray(space.c2w(DronePose(index=jnp.asarray(grid, jnp.int32))))
+    # each view is exactly one pose of the grid
+    match = [np.flatnonzero(np.all(np.abs(table - m).reshape(len(grid), -1) <= 1e-5, axis=1)) for m in c2w]
+    assert all(len(m) == 1 for m in match)
+    idx = grid[[m[0] for m in match]]
+    d = np.abs(np.diff(idx, axis=0))
+    d[:, 4] = np.minimum(d[:, 4], lim[4] - d[:, 4])  # azimuth wraps
+    assert np.all(d.sum(1) <= 1)
+    assert np.sum(d.sum(1) == 1) >= 30  # it walks
+    assert np.all(task.clear(c2w[:, :3, 3].astype(np.float64)))
+    dcfg = D.DataConfig(**D.WALK_DATA)
+    lo, hi = task.scene.scene_box
+    unit = np.median(radii_from_knn(sample_proxies(lo, hi, 20000, seed=0)))
+    assert task.tolerance(dcfg) == pytest.approx(2.0 * unit, rel=1e-6)
+    assert task.tolerance(D.DataConfig()) == task.shell
+    with pytest.raises(ValueError, match="views"):
+        D.DataConfig(views="orbit")
+    with pytest.raises(ValueError, match="history"):
+        D.DataConfig(max_views=100, history=32)
+
+
 def test_a_few_train_steps_reduce_the_loss_on_a_tiny_fixed_batch(tiny_data):
     graphdef, params = init_model(TINY, seed=0)
     tcfg = T.TrainConfig(steps=20, batch_examples=2, queries_per_example=256, lr=1e-2, warmup=1, augment=False)

@@ -1,10 +1,15 @@
 """Training examples for the occupancy model, from bundled scenes and procedural shapes only.
 
 An example is one simulated map state and labelled queries:
-1. ``n_views`` depth views (1 to 32; half of the examples 1-6) from random camera positions clear of geometry
-   in the scene's camera box, each looking at a random true-surface point (70 %) or box point (30 %); in half
-   of the examples the views cluster within 0.3 S of an anchor, as along a trajectory. Depth is exact
-   (`sensor.capture_depth`, range 3 S).
+1. ``n_views`` depth views, exact depth (`sensor.capture_depth`, range 3 S), drawn one of two ways
+   (`DataConfig.views`):
+   - ``"walk"`` (`WALK_DATA`, the model in ``checkpoints/walk``): the agent's own views, a random walk of
+     single moves on the scene's drone pose grid (`actions.scene_action_space`: cell centres, 5 elevations x 10 azimuths)
+     from a start pose or a random clear cell, 1 to 100 views (half of the examples 1-20), blind views
+     (sky) kept, the closed loop's map sizes (C = 16384) and carving tolerance (2 median proxy radii);
+   - ``"targets"`` (the shipped model's): 1 to 32 views (half of the examples 1-6) from random camera positions clear of geometry
+     in the scene's camera box, each looking at a random true-surface point (70 %) or box point (30 %); in
+     half of the examples the views cluster within 0.3 S of an anchor, as along a trajectory.
 2. The views go through `mapping.update_map`, the very function of the closed loop (``points_per_view``
    random pixels each, reservoir buffer, camera history, carving of the queries), so the model trains on
    the inputs it will see.
@@ -47,7 +52,9 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
+from ..actions import _DRONE_DELTAS, grid_shape, rotation_table, scene_action_space
 from ..camera import Camera, look_at
+from ..gaussians import radii_from_knn, sample_proxies
 from ..scene import Scene, clear_of_geometry, load_scene, make_intersector
 from ..sensor import DEFAULT_MAX_RANGE_FRACTION, capture_depth
 from ..truth import SHELL_FRACTION, mesh_occupancy
@@ -56,6 +63,20 @@ from .mapping import init_map, update_map
 
 NEAR_SIGMA_FRACTION = 0.02 # std of the near-surface query noise, x S
 DATA_CAMERA = Camera.from_fov(48, 84, 60.0)
+VIEW_KINDS = ("targets", "walk")
+WALK_PERSIST = 0.5          # "walk" views: chance of repeating the previous move when it is legal
+
+
+# The data settings of "walk" examples: the closed loop's map (`explore`'s surface capacity, up to 100 views,
+# carving tolerance of ExploreConfig.tolerance_radii = 2 median proxy radii at 20k proxies) at the planning
+# image size (the sensor's 128 x 228 costs 4x the ray casts for the same 512 pixels kept per view).
+WALK_DATA = dict(views="walk", max_views=100, history=128, capacity=16384, image=(64, 112), tolerance_radii=2.0)
+
+
+def data_camera(dcfg: "DataConfig") -> Camera:
+    """The depth camera of the examples (60 deg vertical field of view, the agent's)."""
+    h, w = dcfg.image
+    return Camera.from_fov(int(h), int(w), 60.0)
 
 # Validation scenes are never trained on (castle_60m is the demo scene: it measures generalisation honestly).
 VAL_SCENES = ("castle_60m", "gothic_cathedral", "vizdoom_my_way_home")
@@ -77,6 +98,25 @@ class DataConfig:
     local_k: int = 16
     local_scales: int = 3
     downsample: int = 4
+    # how the views are drawn: "targets" (random clear positions looking at surface or box points) or "walk"
+    # (the agent's own: a random walk of single moves on the scene's drone pose grid, module docstring)
+    views: str = "targets"
+    image: tuple[int, int] = (48, 84)   # depth image (height, width) of the views
+    # carving tolerance: 0 = the labels' shell (SHELL_FRACTION x S); > 0 = that many median proxy radii of
+    # `tolerance_proxies` uniform proxies in the scene box, the rule of `explore` (ExploreConfig.tolerance_radii)
+    tolerance_radii: float = 0.0
+    tolerance_proxies: int = 20000
+
+    def __post_init__(self):
+        if self.views not in VIEW_KINDS:
+            raise ValueError(f"DataConfig.views must be one of {VIEW_KINDS}, got {self.views!r}")
+        if self.max_views > self.history:
+            raise ValueError(f"DataConfig.max_views ({self.max_views}) must not exceed history ({self.history}): "
+                             f"the camera ring would forget views the map kept")
+        if not 1 <= self.min_views <= self.max_views:
+            raise ValueError(f"DataConfig needs 1 <= min_views <= max_views, got {self.min_views}, {self.max_views}")
+        if self.tolerance_radii < 0:
+            raise ValueError(f"DataConfig.tolerance_radii must be >= 0, got {self.tolerance_radii}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -217,6 +257,15 @@ class Task:
     occupied: Callable[[np.ndarray], np.ndarray]   # [M, 3] world -> [M] bool
     surface: np.ndarray                            # [n, 3] area-weighted true-surface samples
     camera_pool: np.ndarray                        # [m, 3] camera positions clear of geometry
+    clear: Callable[[np.ndarray], np.ndarray] | None = None  # [M, 3] world -> [M] bool: a camera may be there
+    _tolerances: dict = dataclasses.field(default_factory=dict, repr=False)  # per-task caches
+
+    def tolerance(self, dcfg: "DataConfig") -> float:
+        """The carving tolerance of this task's examples (`carving_tolerance`, computed once per setting)."""
+        key = (dcfg.tolerance_radii, dcfg.tolerance_proxies)
+        if key not in self._tolerances:
+            self._tolerances[key] = carving_tolerance(self, dcfg)
+        return self._tolerances[key]
 
     @property
     def shell(self) -> float:
@@ -244,9 +293,11 @@ def mesh_task(scene: Scene, seed: int = 0) -> Task:
     rng = np.random.default_rng(seed)
     occupied = mesh_occupancy(scene, rng)  # same generator: the stream the shipped data was drawn with
     clearance = max(scene.ground_clearance, 2.0 * SHELL_FRACTION * scene.scale)
-    pool = _camera_pool(scene, lambda p: clear_of_geometry((scene.mesh, scene.intersector, scene.kind), p,
-                                                           clearance), rng)
-    return Task(scene, occupied, _box_surface_samples(scene.mesh, scene.scene_box, 20_000, rng), pool)
+    def clear(p):
+        return clear_of_geometry((scene.mesh, scene.intersector, scene.kind), p, clearance)
+
+    pool = _camera_pool(scene, clear, rng)
+    return Task(scene, occupied, _box_surface_samples(scene.mesh, scene.scene_box, 20_000, rng), pool, clear)
 
 
 def procedural_task(kind: str, seed: int) -> Task:
@@ -274,14 +325,18 @@ def procedural_task(kind: str, seed: int) -> Task:
         clearance = max(0.5, 0.02 * S)
         camera_box = np.array([[lo[0] - m, lo[1] - m, clearance], [hi[0] + m, hi[1] + m, hi[2] + m]])
         scene_kind = "outdoor"
+    shape = grid_shape(camera_box[1] - camera_box[0], S, scene_kind)  # the pose grid `derive_settings` would give
     scene = Scene(name=f"procedural_{kind}_{seed}", path=None, mesh=mesh, kind=scene_kind, scene_box=scene_box,
-                  camera_box=camera_box, grid_shape=(1, 1, 1), start_indices=np.zeros((1, 5), np.int64),
+                  camera_box=camera_box, grid_shape=shape, start_indices=np.zeros((1, 5), np.int64),
                   ground_clearance=clearance, settings_source="procedural", settings={},
                   intersector=make_intersector(mesh))
     shell = SHELL_FRACTION * scene.scale
     margin = clearance if kind == "room" else 2.0 * max(clearance, shell)
-    pool = _camera_pool(scene, lambda p: sdf(p) > margin, rng)
-    return Task(scene, lambda p: sdf(p) <= shell, _box_surface_samples(mesh, scene_box, 20_000, rng), pool)
+    def clear(p):
+        return sdf(p) > margin
+
+    pool = _camera_pool(scene, clear, rng)
+    return Task(scene, lambda p: sdf(p) <= shell, _box_surface_samples(mesh, scene_box, 20_000, rng), pool, clear)
 
 
 # ----------------------------------------------------------------------------------------- examples
@@ -310,10 +365,67 @@ def sample_views(task: Task, n: int, rng: np.random.Generator, clustered: bool) 
     return np.concatenate(out)
 
 
+def walk_views(task: Task, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``[n, 4, 4]`` c2w poses of a random walk on the scene's drone pose grid (`actions.scene_action_space`):
+    the agent's own views. The walk starts at one of the scene's start poses (half of the walks, scenes with
+    starts) or at a random clear cell with random angles; each step makes one of the ten moves of the
+    grid, repeating the previous one with probability `WALK_PERSIST` when it is legal and otherwise
+    drawing uniformly among the legal ones (inside the grid, destination cell centre clear of geometry by
+    the task's clearance). A pose with no legal move stays (the agent stays when refused)."""
+    space = scene_action_space(task.scene)
+    shape = space.shape
+    lim = np.array(shape + (len(space.elevations_deg), space.n_azimuth))
+    table = np.asarray(space.centres, np.float64)       # the host's cell centres, as `DroneGrid.position`
+    ii = np.stack(np.meshgrid(*[np.arange(k) for k in shape], indexing="ij"), -1).reshape(-1, 3)
+    centres = np.stack([table[k][ii[:, k]] for k in range(3)], -1)
+    if "grid_clear" not in task._tolerances:  # per task, once
+        task._tolerances["grid_clear"] = (np.asarray(task.clear(centres), bool).reshape(shape) if task.clear is not None
+                                          else np.ones(shape, bool))
+    clear = task._tolerances["grid_clear"]
+    if not clear.any():
+        raise ValueError(f"scene {task.scene.name}: no cell of its pose grid {shape} is clear of geometry")
+    starts = np.asarray(task.scene.start_indices)
+    starts = starts[[bool(clear[tuple(x[:3])]) and np.all(x < lim) for x in starts]] if len(starts) else starts
+    if len(starts) and task.scene.settings_source != "procedural" and rng.random() < 0.5:
+        pose = starts[rng.integers(len(starts))].astype(np.int64)
+    else:
+        cells = np.argwhere(clear)
+        pose = np.concatenate([cells[rng.integers(len(cells))], [rng.integers(lim[3]), rng.integers(lim[4])]])
+    poses, prev = [pose.copy()], -1
+    for _ in range(n - 1):
+        nxt = pose[None] + _DRONE_DELTAS
+        nxt[:, 4] %= lim[4]
+        ok = np.all((nxt[:, :4] >= 0) & (nxt[:, :4] < lim[:4]), 1)
+        ok[ok] = clear[tuple(nxt[ok, :3].T)]
+        if ok.any():
+            a = prev if prev >= 0 and ok[prev] and rng.random() < WALK_PERSIST else int(rng.choice(np.flatnonzero(ok)))
+            pose, prev = nxt[a], a
+        poses.append(pose.copy())
+    idx = np.stack(poses)
+    rot = rotation_table(space.elevations_deg, np.arange(space.n_azimuth) * (360.0 / space.n_azimuth))
+    c2w = np.tile(np.eye(4, dtype=np.float32), (len(idx), 1, 1))   # `DroneGrid.c2w` on the host
+    c2w[:, :3, :3] = rot[idx[:, 3], idx[:, 4]]
+    c2w[:, :3, 3] = np.stack([table[k][idx[:, k]] for k in range(3)], -1)
+    return c2w
+
+
 def _n_views(dcfg: DataConfig, rng) -> int:
-    if rng.random() < 0.5:
-        return int(rng.integers(dcfg.min_views, min(6, dcfg.max_views) + 1))
-    return int(rng.integers(min(7, dcfg.max_views), dcfg.max_views + 1))
+    """Half of the examples have few views (up to 6 of 32 for "targets", up to a fifth of ``max_views`` for
+    "walk"), the other half up to ``max_views``."""
+    few = 6 if dcfg.views == "targets" else max(1, dcfg.max_views // 5)
+    few = min(few, dcfg.max_views)
+    if rng.random() < 0.5 or few >= dcfg.max_views:
+        return int(rng.integers(dcfg.min_views, few + 1))
+    return int(rng.integers(few + 1, dcfg.max_views + 1))
+
+
+def carving_tolerance(task: Task, dcfg: DataConfig) -> float:
+    """The carving tolerance of an example (`DataConfig.tolerance_radii`)."""
+    if dcfg.tolerance_radii == 0:
+        return task.shell
+    lo, hi = task.scene.scene_box
+    unit = float(np.median(radii_from_knn(sample_proxies(lo, hi, dcfg.tolerance_proxies, seed=0))))
+    return dcfg.tolerance_radii * unit
 
 
 def draw_queries(task: Task, n: int, rng) -> tuple[np.ndarray, np.ndarray]:
@@ -372,25 +484,30 @@ def neighbours_host(points, valid, queries, n_scales: int, downsample: int, k: i
 def make_example(task: Task, dcfg: DataConfig, rng: np.random.Generator) -> dict:
     """One example (module docstring) as a dict of numpy arrays, coordinates in the scene-box frame."""
     scene = task.scene
+    cam = data_camera(dcfg)
     n = _n_views(dcfg, rng)
-    clustered = rng.random() < 0.5
-    c2w = sample_views(task, n, rng, clustered)
-    depth = capture_depth(scene, DATA_CAMERA, c2w, max_range=DEFAULT_MAX_RANGE_FRACTION * scene.scale)
-    for _ in range(5):  # replace views that see almost nothing
-        bad = np.flatnonzero((depth > 0).mean(axis=(1, 2)) < 0.02)
-        if len(bad) == 0:
-            break
-        c2w[bad] = sample_views(task, len(bad), rng, False)
-        depth[bad] = capture_depth(scene, DATA_CAMERA, c2w[bad], max_range=DEFAULT_MAX_RANGE_FRACTION * scene.scale)
+    if dcfg.views == "walk":  # the agent's views as they come, blind ones included (looking at the sky)
+        c2w = walk_views(task, n, rng)
+        depth = capture_depth(scene, cam, c2w, max_range=DEFAULT_MAX_RANGE_FRACTION * scene.scale)
+    else:
+        clustered = rng.random() < 0.5
+        c2w = sample_views(task, n, rng, clustered)
+        depth = capture_depth(scene, cam, c2w, max_range=DEFAULT_MAX_RANGE_FRACTION * scene.scale)
+        for _ in range(5):  # replace views that see almost nothing
+            bad = np.flatnonzero((depth > 0).mean(axis=(1, 2)) < 0.02)
+            if len(bad) == 0:
+                break
+            c2w[bad] = sample_views(task, len(bad), rng, False)
+            depth[bad] = capture_depth(scene, cam, c2w[bad], max_range=DEFAULT_MAX_RANGE_FRACTION * scene.scale)
     queries, near = draw_queries(task, dcfg.n_queries, rng)
     labels = task.occupied(queries)
     vmax = dcfg.max_views
-    depths = np.zeros((vmax, DATA_CAMERA.height, DATA_CAMERA.width), np.float32)
+    depths = np.zeros((vmax, cam.height, cam.width), np.float32)
     poses = np.tile(np.eye(4, dtype=np.float32), (vmax, 1, 1))
     depths[:n], poses[:n] = depth, c2w
     ok = np.arange(vmax) < n
-    state = _build_map(DATA_CAMERA, depths, poses, ok, queries.astype(np.float32), scene.scene_box.astype(np.float32),
-                       np.float32(task.shell), np.float32(DEFAULT_MAX_RANGE_FRACTION * scene.scale),
+    state = _build_map(cam, depths, poses, ok, queries.astype(np.float32), scene.scene_box.astype(np.float32),
+                       np.float32(task.tolerance(dcfg)), np.float32(DEFAULT_MAX_RANGE_FRACTION * scene.scale),
                        jax.random.PRNGKey(int(rng.integers(2 ** 31))), capacity=dcfg.capacity,
                        history=dcfg.history, points_per_view=dcfg.points_per_view)
     centre, radius = np.asarray(state.centre), float(state.radius)
