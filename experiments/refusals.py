@@ -13,7 +13,9 @@ Prints one row per refusal and writes them with the episode's coverage to ``--ou
 imagined-occupied proxy, blocked by a proxy not looked at (`explore.blocking`: with ``look_first`` on, never
 seen, and with ``look_first_seen = evidence`` also without carving evidence), else free,
 and how many proxies no view has seen. The test is `actions.moves_blocked` on the proxies alone: the search
-also avoids the surface Gaussians and the refused moves, and may take flown ones.
+also avoids the surface Gaussians and the refused moves, and may take flown ones. For each legal move an
+imagined-occupied proxy blocks, it prints the move's true clearance (its distance to the mesh) and the three
+nearest blocking proxies: distance to the move, opacity, carving counts and true occupancy.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
+import trimesh
 from scipy.spatial import cKDTree
 
 from magijax.actions import DRONE_ACTIONS, WHEELED_ACTIONS, moves_blocked
@@ -32,6 +35,14 @@ from magijax.explore import blocking, explore_batch
 from magijax.gaussians import OCCUPIED
 from magijax.scene import load_scene
 from magijax.sensor import first_hits
+from magijax.truth import mesh_occupancy
+
+
+def segment_distance(points, a, b) -> np.ndarray:
+    """``[N]`` distance of each point to the segment a -> b (float64)."""
+    d = b - a
+    t = np.clip(((points - a) @ d) / max(float(d @ d), 1e-12), 0.0, 1.0)
+    return np.linalg.norm(points - (a + t[:, None] * d), axis=1)
 
 
 def main():
@@ -48,6 +59,18 @@ def main():
     inspect = {int(x) for x in args.inspect.split(",") if x}
     scene = load_scene(args.scene)
     log = []
+    cache = {}
+
+    def truth_fn():  # the scene's ground-truth occupancy (the oracle's answers), built on first use
+        if "truth" not in cache:
+            cache["truth"] = mesh_occupancy(scene)
+        return cache["truth"]
+
+    def truth_tree():  # dense true-surface samples: a point's distance to the mesh
+        if "tree" not in cache:
+            pts, _ = trimesh.sample.sample_surface(scene.mesh, 400_000, seed=np.random.default_rng(0))
+            cache["tree"] = cKDTree(np.concatenate([pts, scene.mesh.vertices]))
+        return cache["tree"]
 
     def probe(t, setups, agents, tasks):
         a = jax.device_get(jax.tree_util.tree_map(lambda x: x[0], agents))
@@ -70,6 +93,19 @@ def main():
             print(f"step {t}: camera at {np.asarray(p0, np.float64).round(2).tolist()}, safety radius "
                   f"{safety:.2f} m, {int((~log[-1]['seen']).sum())} proxies never seen; moves: "
                   + ", ".join(f"{name} {st}" for name, st in zip(names, state)), flush=True)
+            for j in np.flatnonzero(np.asarray(ok) & occ):  # what blocks each move the imagined map closes
+                a0, a1 = np.asarray(p0, np.float64), np.asarray(p1, np.float64)[j]
+                dist = segment_distance(means, a0, a1)
+                sel = np.flatnonzero((log[-1]["opacity"] > OCCUPIED) & (dist <= safety))
+                sel = sel[np.argsort(dist[sel])][:3]
+                truth = truth_fn()(means[sel].astype(np.float64))
+                along = a0 + np.linspace(0.0, 1.0, 33)[:, None] * (a1 - a0)
+                clear = float(truth_tree().query(along)[0].min())
+                print(f"  {names[j]} (true clearance of the move {clear:.2f} m, simulator margin "
+                      f"{0.5 * scene.ground_clearance:.2f} m): " + "; ".join(
+                          f"proxy {i} {dist[i]:.2f} m from it, opacity {log[-1]['opacity'][i]:.2f}, carved free "
+                          f"{int(m.n_free[i])} / surface {int(m.n_surface[i])}, truly "
+                          f"{'occupied' if tr else 'empty'}" for i, tr in zip(sel, truth)), flush=True)
 
     spec = dict(scene=scene, policy=args.policy, seed=args.start, start=args.start, **fields)
     ep = explore_batch([spec], args.steps, args.preset, rules=args.rules, probe=probe)[0]
