@@ -18,8 +18,10 @@ segment_hits_mesh` with the episode's margin, half the ground clearance: the rul
 refuses a move), from the start's cell; every pose (5 elevations x 10 azimuths) of a reachable cell counts.
 It is the most any policy can cover from that start, whatever its number of steps. ``--safety``: a move
 must also keep the planner's safety radius (`ExploreConfig.safety_radii` median proxy radii, the episode's
-proxies) from the mesh along its whole segment, which the planner asks of its imagined map: the most a
-policy can cover from the start without grazing walls.
+proxies) from the mesh along its segment, which the planner asks of its imagined map: about the most a
+policy can cover from the start without grazing walls (the planner tests proxies, not the mesh, so an
+episode may pass a little closer). With ``--starts`` the coverage samples are the episode's own (seed =
+start).
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ from magijax.camera import Camera
 from magijax.config import PRESETS
 from magijax.grid import write_atomic
 from magijax.metrics import CoverageTracker
-from magijax.scene import SPLITS, clear_of_geometry, load_scene
+from magijax.scene import SPLITS, clear_of_geometry, distance_to_mesh, load_scene
 from magijax.sensor import backproject_each, capture_depth, segment_hits_mesh
 from magijax.summary import machine, update_page
 
@@ -71,15 +73,6 @@ def all_poses(scene) -> tuple[np.ndarray, int, int]:
     return poses_of_cells(scene, ok), int(ok.sum()), len(cells)
 
 
-def surface_tree(scene, n: int = 400_000):
-    """A kd-tree of dense true-surface samples (and the vertices): a point's distance to the mesh."""
-    from scipy.spatial import cKDTree
-    import trimesh
-
-    pts, _ = trimesh.sample.sample_surface(scene.mesh, n, seed=np.random.default_rng(0))
-    return cKDTree(np.concatenate([pts, scene.mesh.vertices]))
-
-
 def safety_radius(scene, seed: int = 0) -> float:
     """The planner's safety radius of an episode with ``seed`` at the cpu preset: `ExploreConfig.safety_radii`
     median proxy radii (the rule of `explore`)."""
@@ -93,8 +86,8 @@ def safety_radius(scene, seed: int = 0) -> float:
 def reachable_cells(scene, start: int, clearance: float = 0.0) -> np.ndarray:
     """``[nx, ny, nz]`` bool: the cells the drone reaches from start pose ``start`` by moves the simulator
     allows (module docstring); the start's own cell included. ``clearance > 0``: a move must also keep that
-    distance from the mesh along its whole segment (33 points; the simulator tests the ray ahead only, so
-    it lets a move graze a wall)."""
+    distance from the mesh along its segment ahead of the start (32 points; `scene.distance_to_mesh`, within
+    its sample spacing; the simulator tests the ray ahead only, so it lets a move graze a wall)."""
     space = scene_action_space(scene)
     shape = tuple(int(n) for n in scene.grid_shape)
     table = np.asarray(space.centres, np.float64)
@@ -105,7 +98,6 @@ def reachable_cells(scene, start: int, clearance: float = 0.0) -> np.ndarray:
     front = first[None]
     steps = np.concatenate([np.eye(3, dtype=np.int64), -np.eye(3, dtype=np.int64)])
     margin = 0.5 * scene.ground_clearance  # explore's simulator margin
-    tree = None
     while len(front):
         src = np.repeat(front, len(steps), 0)
         dst = src + np.tile(steps, (len(front), 1))
@@ -113,12 +105,13 @@ def reachable_cells(scene, start: int, clearance: float = 0.0) -> np.ndarray:
         src, dst = src[inside], dst[inside]
         new = ~seen[tuple(dst.T)]
         src, dst = src[new], dst[new]
-        ok = ~np.asarray(segment_hits_mesh(scene, centre(src), centre(dst), margin), bool) if len(dst) else dst[:, 0] > 0
-        if clearance > 0 and len(dst):
-            tree = tree or surface_tree(scene)
+        if not len(dst):
+            break
+        ok = ~np.asarray(segment_hits_mesh(scene, centre(src), centre(dst), margin), bool)
+        if clearance > 0:  # points ahead of the start only, as `actions.segment_blocked` (t > 0)
             a, b = centre(src), centre(dst)
-            along = a[:, None] + np.linspace(0.0, 1.0, 33)[None, :, None] * (b - a)[:, None]
-            ok &= tree.query(along.reshape(-1, 3))[0].reshape(len(a), -1).min(1) >= clearance
+            along = a[:, None] + np.linspace(0.0, 1.0, 33)[None, 1:, None] * (b - a)[:, None]
+            ok &= distance_to_mesh(scene.mesh, along)[0].reshape(len(a), -1).min(1) >= clearance
         dst = np.unique(dst[ok], axis=0)
         seen[tuple(dst.T)] = True
         front = dst
@@ -128,7 +121,8 @@ def reachable_cells(scene, start: int, clearance: float = 0.0) -> np.ndarray:
 def ceiling(scene, chunk: int = 64, start: int | None = None, safety: bool = False) -> dict:
     cfg = PRESETS["cpu"]
     cam = Camera.from_fov(cfg.sensor_height, cfg.sensor_width, cfg.fov_y_deg)
-    tracker = CoverageTracker.for_scene(scene, n=cfg.n_samples, seed=0)
+    # the coverage samples of the benchmark's episode (seed = start), seed 0's for the whole grid
+    tracker = CoverageTracker.for_scene(scene, n=cfg.n_samples, seed=0 if start is None else start)
     poses, kept, n_cells = all_poses(scene)
     extra = {}
     if start is not None:  # only the cells reachable from the start, every pose of each
@@ -177,6 +171,8 @@ def main():
     args = ap.parse_args()
     path = Path(args.results)
     default_file = path.resolve() == (ROOT / "docs" / "results" / "ceiling.json").resolve()
+    if args.safety and args.starts is None:
+        ap.error("--safety needs --starts")
     if args.starts is not None and default_file:
         ap.error("--starts needs its own --results file (docs/results/ceiling.json holds the whole-grid ceilings)")
     if args.table_only:

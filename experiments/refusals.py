@@ -15,7 +15,8 @@ seen, and with ``look_first_seen = evidence`` also without carving evidence), el
 and how many proxies no view has seen. The test is `actions.moves_blocked` on the proxies alone: the search
 also avoids the surface Gaussians and the refused moves, and may take flown ones. For each legal move an
 imagined-occupied proxy blocks, it prints the move's true clearance (its distance to the mesh) and the three
-nearest blocking proxies: distance to the move, opacity, carving counts and true occupancy.
+nearest blocking proxies (`actions.segment_blocked`'s rule: closer than the safety radius, ahead of the
+start): distance to the move, opacity, carving counts and true occupancy. ``--out`` keeps these lines too.
 """
 
 from __future__ import annotations
@@ -26,23 +27,24 @@ from pathlib import Path
 
 import jax
 import numpy as np
-import trimesh
 from scipy.spatial import cKDTree
 
 from magijax.actions import DRONE_ACTIONS, WHEELED_ACTIONS, moves_blocked
 from magijax.config import add_arguments, overrides_from
 from magijax.explore import blocking, explore_batch
 from magijax.gaussians import OCCUPIED
-from magijax.scene import load_scene
+from magijax.scene import distance_to_mesh, load_scene
 from magijax.sensor import first_hits
 from magijax.truth import mesh_occupancy
 
 
-def segment_distance(points, a, b) -> np.ndarray:
-    """``[N]`` distance of each point to the segment a -> b (float64)."""
+def segment_distance(points, a, b) -> tuple[np.ndarray, np.ndarray]:
+    """(``[N]`` distance of each point to the segment a -> b, ``[N]`` the segment parameter t of its closest
+    point), float64: the quantities of `actions.segment_blocked` (a point blocks when distance < radius and
+    t > 0)."""
     d = b - a
     t = np.clip(((points - a) @ d) / max(float(d @ d), 1e-12), 0.0, 1.0)
-    return np.linalg.norm(points - (a + t[:, None] * d), axis=1)
+    return np.linalg.norm(points - (a + t[:, None] * d), axis=1), t
 
 
 def main():
@@ -66,11 +68,7 @@ def main():
             cache["truth"] = mesh_occupancy(scene)
         return cache["truth"]
 
-    def truth_tree():  # dense true-surface samples: a point's distance to the mesh
-        if "tree" not in cache:
-            pts, _ = trimesh.sample.sample_surface(scene.mesh, 400_000, seed=np.random.default_rng(0))
-            cache["tree"] = cKDTree(np.concatenate([pts, scene.mesh.vertices]))
-        return cache["tree"]
+    inspected = []  # the --inspect lines, kept in --out
 
     def probe(t, setups, agents, tasks):
         a = jax.device_get(jax.tree_util.tree_map(lambda x: x[0], agents))
@@ -90,22 +88,27 @@ def main():
             state = ["illegal" if not o else "occupied" if b else "not looked at" if u else "free"
                      for o, b, u in zip(np.asarray(ok), occ, uns)]
             names = DRONE_ACTIONS if len(state) == len(DRONE_ACTIONS) else WHEELED_ACTIONS
-            print(f"step {t}: camera at {np.asarray(p0, np.float64).round(2).tolist()}, safety radius "
-                  f"{safety:.2f} m, {int((~log[-1]['seen']).sum())} proxies never seen; moves: "
-                  + ", ".join(f"{name} {st}" for name, st in zip(names, state)), flush=True)
+            line = (f"step {t}: camera at {np.asarray(p0, np.float64).round(2).tolist()}, safety radius "
+                    f"{safety:.2f} m, {int((~log[-1]['seen']).sum())} proxies never seen; moves: "
+                    + ", ".join(f"{name} {st}" for name, st in zip(names, state)))
+            inspected.append(line)
+            print(line, flush=True)
             for j in np.flatnonzero(np.asarray(ok) & occ):  # what blocks each move the imagined map closes
                 a0, a1 = np.asarray(p0, np.float64), np.asarray(p1, np.float64)[j]
-                dist = segment_distance(means, a0, a1)
-                sel = np.flatnonzero((log[-1]["opacity"] > OCCUPIED) & (dist <= safety))
+                dist, t_seg = segment_distance(means.astype(np.float64), a0, a1)
+                sel = np.flatnonzero((log[-1]["opacity"] > OCCUPIED) & (dist < safety) & (t_seg > 0))
                 sel = sel[np.argsort(dist[sel])][:3]
                 truth = truth_fn()(means[sel].astype(np.float64))
-                along = a0 + np.linspace(0.0, 1.0, 33)[:, None] * (a1 - a0)
-                clear = float(truth_tree().query(along)[0].min())
-                print(f"  {names[j]} (true clearance of the move {clear:.2f} m, simulator margin "
-                      f"{0.5 * scene.ground_clearance:.2f} m): " + "; ".join(
-                          f"proxy {i} {dist[i]:.2f} m from it, opacity {log[-1]['opacity'][i]:.2f}, carved free "
-                          f"{int(m.n_free[i])} / surface {int(m.n_surface[i])}, truly "
-                          f"{'occupied' if tr else 'empty'}" for i, tr in zip(sel, truth)), flush=True)
+                along = a0 + np.linspace(0.0, 1.0, 33)[1:, None] * (a1 - a0)  # ahead of the start, as the test
+                dmesh, spacing = distance_to_mesh(scene.mesh, along)
+                clear = float(dmesh.min())
+                line = (f"  {names[j]} (true clearance of the move {clear:.2f} m +- {spacing:.2f}, simulator margin "
+                        f"{0.5 * scene.ground_clearance:.2f} m): " + "; ".join(
+                            f"proxy {i} {dist[i]:.2f} m from it, opacity {log[-1]['opacity'][i]:.2f}, carved free "
+                            f"{int(m.n_free[i])} / surface {int(m.n_surface[i])}, truly "
+                            f"{'occupied' if tr else 'empty'}" for i, tr in zip(sel, truth)))
+                inspected.append(line)
+                print(line, flush=True)
 
     spec = dict(scene=scene, policy=args.policy, seed=args.start, start=args.start, **fields)
     ep = explore_batch([spec], args.steps, args.preset, rules=args.rules, probe=probe)[0]
@@ -134,7 +137,8 @@ def main():
     if args.out:
         Path(args.out).write_text(json.dumps(dict(scene=args.scene, start=args.start, policy=args.policy,
                                                   fields=fields, refusals=int(ep.refusals), auc=float(ep.auc),
-                                                  final=float(ep.final_coverage), rows=rows), indent=1) + "\n")
+                                                  final=float(ep.final_coverage), rows=rows,
+                                                  inspect=inspected), indent=1) + "\n")
 
 
 if __name__ == "__main__":

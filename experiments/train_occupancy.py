@@ -4,8 +4,9 @@
     python experiments/train_occupancy.py --smoke          # a 2-minute check of the whole pipeline
     python experiments/train_occupancy.py --evaluate checkpoints/occupancy_small   # a checkpoint on the validation
                                                            # set, by query class, against carving
-    python experiments/train_occupancy.py --views walk --procedural 200 --out checkpoints/walk/occupancy_small --docs runs/walk
+    python experiments/train_occupancy.py --views walk --procedural 200 --budget-min 30
                                                            # the model trained on the agent's own walks
+                                                           # (checkpoints/walk; results under runs/walk)
 
 Data: `magijax.occupancy.data` examples from the 9 training bundled scenes + procedural shapes, cached as
 npz shards under ``--cache`` (resumable); validation on the 3 held-out scenes of `data.VAL_SCENES`.
@@ -21,6 +22,7 @@ import dataclasses
 import json
 import os
 import platform
+import sys
 import time
 from pathlib import Path
 
@@ -72,8 +74,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--budget-min", type=float, default=48.0, help="stop training after this many minutes")
     ap.add_argument("--cache", default=str(ROOT / "runs" / "occupancy_data"))
     ap.add_argument("--run-dir", default=str(ROOT / "runs" / "occupancy_train"))
-    ap.add_argument("--out", default=str(ROOT / "checkpoints" / "occupancy_small"))
-    ap.add_argument("--docs", default=str(ROOT / "docs"))
+    ap.add_argument("--out", default=None, help="checkpoint path (default: checkpoints/occupancy_small for "
+                                                  "--views targets, checkpoints/walk/occupancy_small for walk)")
+    ap.add_argument("--docs", default=None, help="where the results and loss curve go (default: docs/ for "
+                                                   "--views targets, runs/walk for walk)")
     ap.add_argument("--smoke", action="store_true", help="tiny data and 60 steps, outputs under runs/smoke")
     ap.add_argument("--views", choices=("targets", "walk"), default="targets",
                     help="how the examples' views are drawn (magijax.occupancy.data): targets = 1-32 random views "
@@ -83,6 +87,9 @@ def main(argv=None) -> dict:
                     help="only evaluate this checkpoint on the validation set (by query class) and write --eval-out")
     ap.add_argument("--eval-out", default=None, help="--evaluate: the result file (default: print only)")
     args = ap.parse_args(argv)
+    walk = args.views == "walk"  # never overwrite the shipped checkpoint and its docs with another model
+    args.out = args.out or str(ROOT / "checkpoints" / ("walk/occupancy_small" if walk else "occupancy_small"))
+    args.docs = args.docs or str(ROOT / ("runs/walk" if walk else "docs"))
     if args.smoke:
         args.train_examples, args.val_examples, args.procedural, args.steps = 40, 12, 4, 60
         args.cache, args.run_dir = str(ROOT / "runs" / "smoke" / "data"), str(ROOT / "runs" / "smoke" / "train")
@@ -121,7 +128,8 @@ def main(argv=None) -> dict:
     t_eval = time.time() - t1
     summary = {name: {part: {k: round(v, 4) if isinstance(v, float) else v for k, v in m.items()}
                       for part, m in res.items()} for name, res in ev.items()}
-    results = {"preset": cfg.name, "n_params": n_params, "paper_preset_params": M.count_params(M.init_model(M.PAPER)[1]),
+    results = {"command": "python experiments/train_occupancy.py " + " ".join(sys.argv[1:]),
+               "checkpoint": os.path.relpath(args.out, ROOT), "preset": cfg.name, "n_params": n_params, "paper_preset_params": M.count_params(M.init_model(M.PAPER)[1]),
                "train_scenes": list(D.TRAIN_SCENES), "procedural_scenes": args.procedural,
                "val_scenes": list(D.VAL_SCENES), "train_examples": int(len(train_data["queries"])),
                "val_examples": int(len(val_data["queries"])), "queries_per_example": int(dcfg.n_queries),
@@ -176,6 +184,8 @@ def argv_for_record(args) -> list[str]:
     out = ["--evaluate", str(args.evaluate), "--views", args.views]
     if args.val_examples != 300:
         out += ["--val-examples", str(args.val_examples)]
+    if args.seed != 0:
+        out += ["--seed", str(args.seed)]
     return out + (["--eval-out", "OUT"] if args.eval_out else [])
 
 

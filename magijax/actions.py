@@ -55,7 +55,7 @@ NO_ACTION = -1  # the action recorded for a step that made no move (no valid mov
 
 # Drone moves, in this order; the planner's action index a means DRONE_ACTIONS[a].
 DRONE_ACTIONS = ("+x", "-x", "+y", "-y", "+z", "-z", "+elev", "-elev", "+azim", "-azim")
-_DRONE_DELTAS = np.array([[1, 0, 0, 0, 0], [-1, 0, 0, 0, 0],
+DRONE_DELTAS = np.array([[1, 0, 0, 0, 0], [-1, 0, 0, 0, 0],
                           [0, 1, 0, 0, 0], [0, -1, 0, 0, 0],
                           [0, 0, 1, 0, 0], [0, 0, -1, 0, 0],
                           [0, 0, 0, 1, 0], [0, 0, 0, -1, 0],
@@ -184,7 +184,7 @@ class DroneGrid(ActionSpace):
     def step(self, state: DronePose, action) -> tuple[DronePose, jax.Array]:
         """Successor of one pose ``[5]`` under ``action`` (scalar int) and whether the move is legal
         (inside the grid; elevation does not wrap, azimuth does)."""
-        raw = state.index + jnp.asarray(_DRONE_DELTAS)[action]
+        raw = state.index + jnp.asarray(DRONE_DELTAS)[action]
         lim = self.limits
         ok = jnp.all((raw[:4] >= 0) & (raw[:4] < lim[:4]))
         wrapped = raw.at[4].set(jnp.mod(raw[4], self.n_azimuth))

@@ -420,6 +420,24 @@ def detect_kind(mesh: trimesh.Trimesh, intersector, seed: int = 0) -> str:
     return "indoor" if hit.any() and back[hit].mean() > 0.5 else "outdoor"
 
 
+_DISTANCE_TREES: dict = {}
+
+
+def distance_to_mesh(mesh: trimesh.Trimesh, points, n: int = 400_000) -> tuple[np.ndarray, float]:
+    """(``[M]`` distance in metres of each point ``[M, 3]`` to the nearest of ``n`` area-weighted surface
+    samples and the vertices, the samples' spacing ``sqrt(area / n)``): the distance to the mesh from above,
+    too large by at most about the spacing. The samples are drawn once per mesh (seed 0)."""
+    key = (id(mesh), n)
+    if key not in _DISTANCE_TREES:
+        from scipy.spatial import cKDTree
+
+        pts, _ = trimesh.sample.sample_surface(mesh, n, seed=0)
+        _DISTANCE_TREES[key] = (mesh, cKDTree(np.concatenate([pts, mesh.vertices])))
+    tree = _DISTANCE_TREES[key][1]
+    dist = tree.query(np.asarray(points, np.float64).reshape(-1, 3))[0]
+    return np.asarray(dist, np.float64), float(np.sqrt(mesh.area / n))
+
+
 def _surface_kdtree(mesh: trimesh.Trimesh, spacing: float):
     from scipy.spatial import cKDTree
 

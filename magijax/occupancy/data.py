@@ -52,7 +52,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-from ..actions import _DRONE_DELTAS, grid_shape, rotation_table, scene_action_space
+from ..actions import DRONE_DELTAS, grid_shape, scene_action_space
 from ..camera import Camera, look_at
 from ..gaussians import radii_from_knn, sample_proxies
 from ..scene import Scene, clear_of_geometry, load_scene, make_intersector
@@ -62,7 +62,6 @@ from . import features as F
 from .mapping import init_map, update_map
 
 NEAR_SIGMA_FRACTION = 0.02 # std of the near-surface query noise, x S
-DATA_CAMERA = Camera.from_fov(48, 84, 60.0)
 VIEW_KINDS = ("targets", "walk")
 WALK_PERSIST = 0.5          # "walk" views: chance of repeating the previous move when it is legal
 
@@ -117,6 +116,11 @@ class DataConfig:
             raise ValueError(f"DataConfig needs 1 <= min_views <= max_views, got {self.min_views}, {self.max_views}")
         if self.tolerance_radii < 0:
             raise ValueError(f"DataConfig.tolerance_radii must be >= 0, got {self.tolerance_radii}")
+        object.__setattr__(self, "image", tuple(int(x) for x in self.image))  # a JSON list -> hashable
+        if len(self.image) != 2 or min(self.image) < 1:
+            raise ValueError(f"DataConfig.image must be (height, width) >= 1, got {self.image}")
+        if self.tolerance_radii > 0 and self.tolerance_proxies < 2:
+            raise ValueError(f"DataConfig.tolerance_proxies must be >= 2, got {self.tolerance_proxies}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -258,7 +262,8 @@ class Task:
     surface: np.ndarray                            # [n, 3] area-weighted true-surface samples
     camera_pool: np.ndarray                        # [m, 3] camera positions clear of geometry
     clear: Callable[[np.ndarray], np.ndarray] | None = None  # [M, 3] world -> [M] bool: a camera may be there
-    _tolerances: dict = dataclasses.field(default_factory=dict, repr=False)  # per-task caches
+    _tolerances: dict = dataclasses.field(default_factory=dict, repr=False)  # carving tolerance per setting
+    _grid_clear: np.ndarray | None = dataclasses.field(default=None, repr=False)  # walk_views: clear grid cells
 
     def tolerance(self, dcfg: "DataConfig") -> float:
         """The carving tolerance of this task's examples (`carving_tolerance`, computed once per setting)."""
@@ -378,14 +383,14 @@ def walk_views(task: Task, n: int, rng: np.random.Generator) -> np.ndarray:
     table = np.asarray(space.centres, np.float64)       # the host's cell centres, as `DroneGrid.position`
     ii = np.stack(np.meshgrid(*[np.arange(k) for k in shape], indexing="ij"), -1).reshape(-1, 3)
     centres = np.stack([table[k][ii[:, k]] for k in range(3)], -1)
-    if "grid_clear" not in task._tolerances:  # per task, once
-        task._tolerances["grid_clear"] = (np.asarray(task.clear(centres), bool).reshape(shape) if task.clear is not None
-                                          else np.ones(shape, bool))
-    clear = task._tolerances["grid_clear"]
+    if task._grid_clear is None:  # per task, once
+        task._grid_clear = (np.asarray(task.clear(centres), bool).reshape(shape) if task.clear is not None
+                            else np.ones(shape, bool))
+    clear = task._grid_clear
     if not clear.any():
         raise ValueError(f"scene {task.scene.name}: no cell of its pose grid {shape} is clear of geometry")
     starts = np.asarray(task.scene.start_indices)
-    starts = starts[[bool(clear[tuple(x[:3])]) and np.all(x < lim) for x in starts]] if len(starts) else starts
+    starts = starts[[bool(np.all(x < lim)) and bool(clear[tuple(x[:3])]) for x in starts]] if len(starts) else starts
     if len(starts) and task.scene.settings_source != "procedural" and rng.random() < 0.5:
         pose = starts[rng.integers(len(starts))].astype(np.int64)
     else:
@@ -393,7 +398,7 @@ def walk_views(task: Task, n: int, rng: np.random.Generator) -> np.ndarray:
         pose = np.concatenate([cells[rng.integers(len(cells))], [rng.integers(lim[3]), rng.integers(lim[4])]])
     poses, prev = [pose.copy()], -1
     for _ in range(n - 1):
-        nxt = pose[None] + _DRONE_DELTAS
+        nxt = pose[None] + DRONE_DELTAS
         nxt[:, 4] %= lim[4]
         ok = np.all((nxt[:, :4] >= 0) & (nxt[:, :4] < lim[:4]), 1)
         ok[ok] = clear[tuple(nxt[ok, :3].T)]
@@ -402,18 +407,16 @@ def walk_views(task: Task, n: int, rng: np.random.Generator) -> np.ndarray:
             pose, prev = nxt[a], a
         poses.append(pose.copy())
     idx = np.stack(poses)
-    rot = rotation_table(space.elevations_deg, np.arange(space.n_azimuth) * (360.0 / space.n_azimuth))
-    c2w = np.tile(np.eye(4, dtype=np.float32), (len(idx), 1, 1))   # `DroneGrid.c2w` on the host
-    c2w[:, :3, :3] = rot[idx[:, 3], idx[:, 4]]
-    c2w[:, :3, 3] = np.stack([table[k][idx[:, k]] for k in range(3)], -1)
-    return c2w
+    pad = -(-len(idx) // 128) * 128  # `DroneGrid.c2w` on a fixed number of poses: one compiled program
+    full = np.concatenate([idx, np.repeat(idx[:1], pad - len(idx), 0)])
+    return np.asarray(space.c2w(space.state(full)), np.float32)[:len(idx)]
 
 
 def _n_views(dcfg: DataConfig, rng) -> int:
     """Half of the examples have few views (up to 6 of 32 for "targets", up to a fifth of ``max_views`` for
     "walk"), the other half up to ``max_views``."""
     few = 6 if dcfg.views == "targets" else max(1, dcfg.max_views // 5)
-    few = min(few, dcfg.max_views)
+    few = min(max(few, dcfg.min_views), dcfg.max_views)
     if rng.random() < 0.5 or few >= dcfg.max_views:
         return int(rng.integers(dcfg.min_views, few + 1))
     return int(rng.integers(few + 1, dcfg.max_views + 1))
