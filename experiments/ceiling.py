@@ -64,11 +64,9 @@ def all_poses(scene) -> tuple[np.ndarray, int, int]:
     """(``[P, 4, 4]`` every pose of the scene's drone grid at a cell centre the agent could stand at, cells
     kept, cells): cells at least half the ground clearance (the simulator's margin) from the surface and, for
     outdoor scenes, not enclosed by geometry (`scene.clear_of_geometry`, the test the start poses pass)."""
-    space = scene_action_space(scene)
-    table = np.asarray(space.centres, np.float64)
     nx, ny, nz = scene.grid_shape
     ijk = np.stack(np.meshgrid(np.arange(nx), np.arange(ny), np.arange(nz), indexing="ij"), -1).reshape(-1, 3)
-    cells = np.stack([table[k][ijk[:, k]] for k in range(3)], -1)
+    cells = scene_action_space(scene).cell_centres(ijk)
     ok = clear_of_geometry((scene.mesh, scene.intersector, scene.kind), cells, 0.5 * scene.ground_clearance)
     return poses_of_cells(scene, ok), int(ok.sum()), len(cells)
 
@@ -88,10 +86,8 @@ def reachable_cells(scene, start: int, clearance: float = 0.0) -> np.ndarray:
     allows (module docstring); the start's own cell included. ``clearance > 0``: a move must also keep that
     distance from the mesh along its segment ahead of the start (32 points; `scene.distance_to_mesh`, within
     its sample spacing; the simulator tests the ray ahead only, so it lets a move graze a wall)."""
-    space = scene_action_space(scene)
+    centre = scene_action_space(scene).cell_centres
     shape = tuple(int(n) for n in scene.grid_shape)
-    table = np.asarray(space.centres, np.float64)
-    centre = lambda ijk: np.stack([table[k][ijk[:, k]] for k in range(3)], -1)  # noqa: E731
     seen = np.zeros(shape, bool)
     first = np.asarray(scene.start_indices[start][:3], np.int64)
     seen[tuple(first)] = True
@@ -107,9 +103,9 @@ def reachable_cells(scene, start: int, clearance: float = 0.0) -> np.ndarray:
         src, dst = src[new], dst[new]
         if not len(dst):
             break
-        ok = ~np.asarray(segment_hits_mesh(scene, centre(src), centre(dst), margin), bool)
+        a, b = centre(src), centre(dst)
+        ok = ~np.asarray(segment_hits_mesh(scene, a, b, margin), bool)
         if clearance > 0:  # points ahead of the start only, as `actions.segment_blocked` (t > 0)
-            a, b = centre(src), centre(dst)
             along = a[:, None] + np.linspace(0.0, 1.0, 33)[None, 1:, None] * (b - a)[:, None]
             ok &= distance_to_mesh(scene.mesh, along)[0].reshape(len(a), -1).min(1) >= clearance
         dst = np.unique(dst[ok], axis=0)

@@ -101,7 +101,7 @@ def main(argv=None) -> dict:
 
     cfg = M.preset(args.preset)
     dcfg = D.DataConfig(global_points=cfg.global_points, local_k=cfg.local_k, local_scales=cfg.local_scales,
-                        downsample=cfg.downsample, **(D.WALK_DATA if args.views == "walk" else {}))
+                        downsample=cfg.downsample, **(D.WALK_DATA if walk else {}))
     tcfg = T.TrainConfig(steps=args.steps, batch_examples=args.batch, queries_per_example=args.queries, lr=args.lr,
                          seed=args.seed, eval_every=400 if not args.smoke else 30, eval_examples=48)
     print(f"config: {cfg}\ndata: {dcfg}\ntrain: {tcfg}\nload average at start: {load_average()}", flush=True)
@@ -129,7 +129,8 @@ def main(argv=None) -> dict:
     summary = {name: {part: {k: round(v, 4) if isinstance(v, float) else v for k, v in m.items()}
                       for part, m in res.items()} for name, res in ev.items()}
     results = {"command": "python experiments/train_occupancy.py " + " ".join(sys.argv[1:]),
-               "checkpoint": os.path.relpath(args.out, ROOT), "preset": cfg.name, "n_params": n_params, "paper_preset_params": M.count_params(M.init_model(M.PAPER)[1]),
+               "checkpoint": os.path.relpath(args.out, ROOT), "preset": cfg.name, "n_params": n_params,
+               "paper_preset_params": M.count_params(M.init_model(M.PAPER)[1]),
                "train_scenes": list(D.TRAIN_SCENES), "procedural_scenes": args.procedural,
                "val_scenes": list(D.VAL_SCENES), "train_examples": int(len(train_data["queries"])),
                "val_examples": int(len(val_data["queries"])), "queries_per_example": int(dcfg.n_queries),

@@ -199,6 +199,12 @@ class DroneGrid(ActionSpace):
         # a lookup in the host's table, so a position never depends on how XLA fuses arithmetic
         return jnp.stack([self.centres[k][state.index[..., k]] for k in range(3)], axis=-1)
 
+    def cell_centres(self, ijk) -> np.ndarray:
+        """``[..., 3]`` float64 centres of cells ``ijk [..., 3]`` (host side, no program): the same table
+        as `position`, so the values equal its float32 positions."""
+        table, ijk = np.asarray(self.centres, np.float64), np.asarray(ijk)
+        return np.stack([table[k][ijk[..., k]] for k in range(3)], axis=-1)
+
     def angles(self, state: DronePose) -> tuple[jax.Array, jax.Array]:
         """(elevation_deg, azimuth_deg) ``[...]``."""
         elev = jnp.asarray(self.elevations_deg, jnp.float32)[state.index[..., 3]]

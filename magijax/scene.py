@@ -428,22 +428,23 @@ def distance_to_mesh(mesh: trimesh.Trimesh, points, n: int = 400_000) -> tuple[n
     samples and the vertices, the samples' spacing ``sqrt(area / n)``): the distance to the mesh from above,
     too large by at most about the spacing. The samples are drawn once per mesh (seed 0)."""
     key = (id(mesh), n)
-    if key not in _DISTANCE_TREES:
-        from scipy.spatial import cKDTree
-
-        pts, _ = trimesh.sample.sample_surface(mesh, n, seed=0)
-        _DISTANCE_TREES[key] = (mesh, cKDTree(np.concatenate([pts, mesh.vertices])))
+    if key not in _DISTANCE_TREES:  # the mesh is kept beside its tree, so its id stays its own
+        _DISTANCE_TREES[key] = (mesh, _surface_tree(mesh, n))
     tree = _DISTANCE_TREES[key][1]
     dist = tree.query(np.asarray(points, np.float64).reshape(-1, 3))[0]
     return np.asarray(dist, np.float64), float(np.sqrt(mesh.area / n))
 
 
-def _surface_kdtree(mesh: trimesh.Trimesh, spacing: float):
+def _surface_tree(mesh: trimesh.Trimesh, n: int):
+    """A kd-tree of ``n`` area-weighted surface samples (seed 0) and the mesh's vertices."""
     from scipy.spatial import cKDTree
 
-    n = int(np.clip(mesh.area / max(spacing, 1e-9) ** 2, 2_000, 400_000))
     pts, _ = trimesh.sample.sample_surface(mesh, n, seed=0)
     return cKDTree(np.concatenate([pts, mesh.vertices]))
+
+
+def _surface_kdtree(mesh: trimesh.Trimesh, spacing: float):
+    return _surface_tree(mesh, int(np.clip(mesh.area / max(spacing, 1e-9) ** 2, 2_000, 400_000)))
 
 
 def clear_of_geometry(scene_like, points: np.ndarray, clearance: float) -> np.ndarray:

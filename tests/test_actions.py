@@ -23,6 +23,10 @@ def test_drone_grid_has_ten_moves_and_cell_centres():
     assert SPACE.n_actions == 10 == len(DRONE_ACTIONS)
     s = SPACE.state((0, 3, 1, 2, 0))
     np.testing.assert_allclose(SPACE.position(s), [-6.0, 6.0, 3.0])
+    # the host-side table lookup gives the same positions, every cell
+    cells = np.array(list(itertools.product(*[range(n) for n in (4, 4, 2)])), np.int32)
+    pos = SPACE.position(DronePose(index=jnp.asarray(np.concatenate([cells, np.zeros((len(cells), 2), np.int32)], 1))))
+    np.testing.assert_array_equal(SPACE.cell_centres(cells).astype(np.float32), np.asarray(pos))
     elev, azim = SPACE.angles(SPACE.state((1, 1, 0, 4, 7)))
     assert float(elev) == 60.0 and float(azim) == pytest.approx(252.0)
     # c2w is c2w_from_angles at the cell centre

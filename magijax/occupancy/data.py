@@ -380,12 +380,10 @@ def walk_views(task: Task, n: int, rng: np.random.Generator) -> np.ndarray:
     space = scene_action_space(task.scene)
     shape = space.shape
     lim = np.array(shape + (len(space.elevations_deg), space.n_azimuth))
-    table = np.asarray(space.centres, np.float64)       # the host's cell centres, as `DroneGrid.position`
-    ii = np.stack(np.meshgrid(*[np.arange(k) for k in shape], indexing="ij"), -1).reshape(-1, 3)
-    centres = np.stack([table[k][ii[:, k]] for k in range(3)], -1)
     if task._grid_clear is None:  # per task, once
-        task._grid_clear = (np.asarray(task.clear(centres), bool).reshape(shape) if task.clear is not None
-                            else np.ones(shape, bool))
+        ii = np.stack(np.meshgrid(*[np.arange(k) for k in shape], indexing="ij"), -1).reshape(-1, 3)
+        task._grid_clear = (np.asarray(task.clear(space.cell_centres(ii)), bool).reshape(shape)
+                            if task.clear is not None else np.ones(shape, bool))
     clear = task._grid_clear
     if not clear.any():
         raise ValueError(f"scene {task.scene.name}: no cell of its pose grid {shape} is clear of geometry")
