@@ -7,8 +7,8 @@ loop's `update_map`), draws ``--proxies`` uniform proxies in the scene box, and 
 median of ``--repeats``) the jitted `learned` query, the `carving` query, one `update_map`, and one online
 training step; then the episode's online step (512 samples) in one part and in two, in turns on one
 device, and shared out over the host devices (`make_online_train_step(parts=, axis=)`). Prints a table and
-writes ``docs/occupancy_speed.json``; timings on a shared CPU are noisy, so the load average is recorded beside them. With more than one host device (the CPU split one device per
-core, as the CLI splits it) the learned query is timed a second time with its chunks shared out over the
+writes ``docs/occupancy_speed.json``; timings on a shared CPU are noisy, so the load average is recorded
+beside them. With more than one host device (the CPU split one device per core, as the CLI splits it) the learned query is timed a second time with its chunks shared out over the
 devices (`OccupancyBackend.share_axis`, as an episode alone runs it) and compared with the first.
 """
 
@@ -44,8 +44,9 @@ def timeit(fn, repeats: int) -> tuple[float, float]:
 def online_parts(learned, params, state, proxies, repeats: int, rounds: int = 5) -> dict:
     """The episode's online step (512 samples, AdamW) in one part and in two (`make_online_train_step(parts=)`,
     `ImagineConfig.online_parts`) on the first device, timed in turns (``rounds`` rounds of ``repeats`` calls
-    each, the median of the rounds' medians), and with more than one host device the two parts shared out over them (as an
-    episode alone runs them), checked bit for bit against the same step unshared on those devices."""
+    each, the median of the rounds' medians), and with more than one host device the two parts shared out
+    over them (as an episode alone runs them), checked bit for bit against the same step unshared on those
+    devices."""
     from magijax.explore import VIEW_AXIS
     from magijax.occupancy.train import make_online_train_step
     from magijax.share import replicated
