@@ -7,6 +7,8 @@
     python experiments/train_occupancy.py --views walk --procedural 200 --budget-min 30
                                                            # the model trained on the agent's own walks
                                                            # (checkpoints/walk; results under runs/walk)
+    python experiments/train_occupancy.py --local-k 8      # the preset with 8 neighbours per scale
+                                                           # (checkpoints/k8; results under runs/k8)
 
 Data: `magijax.occupancy.data` examples from the 9 training bundled scenes + procedural shapes, cached as
 npz shards under ``--cache`` (resumable); validation on the 3 held-out scenes of `data.VAL_SCENES`.
@@ -63,6 +65,9 @@ def plot_history(history: dict, path: Path, title: str) -> None:
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", default="small")
+    ap.add_argument("--local-k", type=int, default=None,
+                    help="neighbours per scale (default: the preset's); another k trains a variant of the preset "
+                         "(named <preset>-k<K>, checkpoints/k<K>; results under runs/k<K>)")
     ap.add_argument("--train-examples", type=int, default=2400)
     ap.add_argument("--val-examples", type=int, default=300)
     ap.add_argument("--procedural", type=int, default=120, help="procedural training scenes")
@@ -87,19 +92,26 @@ def main(argv=None) -> dict:
                     help="only evaluate this checkpoint on the validation set (by query class) and write --eval-out")
     ap.add_argument("--eval-out", default=None, help="--evaluate: the result file (default: print only)")
     args = ap.parse_args(argv)
-    walk = args.views == "walk"  # never overwrite the shipped checkpoint and its docs with another model
-    args.out = args.out or str(ROOT / "checkpoints" / ("walk/occupancy_small" if walk else "occupancy_small"))
-    args.docs = args.docs or str(ROOT / ("runs/walk" if walk else "docs"))
+    from magijax.occupancy import model as M
+
+    walk = args.views == "walk"
+    cfg = M.preset(args.preset)
+    if args.local_k is not None and args.local_k != cfg.local_k:
+        if args.local_k < 1:
+            raise SystemExit(f"--local-k must be >= 1, got {args.local_k}")
+        cfg = dataclasses.replace(cfg, name=f"{cfg.name}-k{args.local_k}", local_k=args.local_k)
+    variant = "walk" if walk else f"k{cfg.local_k}" if cfg != M.preset(args.preset) else None
+    # never overwrite the shipped checkpoint and its docs with another model
+    args.out = args.out or str(ROOT / "checkpoints" / (f"{variant}/occupancy_small" if variant else "occupancy_small"))
+    args.docs = args.docs or str(ROOT / (f"runs/{variant}" if variant else "docs"))
     if args.smoke:
         args.train_examples, args.val_examples, args.procedural, args.steps = 40, 12, 4, 60
         args.cache, args.run_dir = str(ROOT / "runs" / "smoke" / "data"), str(ROOT / "runs" / "smoke" / "train")
         args.out, args.docs = str(ROOT / "runs" / "smoke" / "occupancy_small"), str(ROOT / "runs" / "smoke")
 
     from magijax.occupancy import data as D
-    from magijax.occupancy import model as M
     from magijax.occupancy import train as T
 
-    cfg = M.preset(args.preset)
     dcfg = D.DataConfig(global_points=cfg.global_points, local_k=cfg.local_k, local_scales=cfg.local_scales,
                         downsample=cfg.downsample, **(D.WALK_DATA if walk else {}))
     tcfg = T.TrainConfig(steps=args.steps, batch_examples=args.batch, queries_per_example=args.queries, lr=args.lr,

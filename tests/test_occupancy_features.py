@@ -20,18 +20,19 @@ def brute_knn(points, valid, queries, k):
     return np.where(np.isfinite(np.take_along_axis(d, idx, 1)), idx, -1)
 
 
-@pytest.mark.parametrize("n_points, n_valid, n_queries", [(400, 300, 37), (400, 9, 37), (9000, 8000, 150),
-                                                          (9000, 10, 70)])
-def test_knn_equals_numpy_brute_force(n_points, n_valid, n_queries):
+@pytest.mark.parametrize("n_points, n_valid, n_queries, k", [(400, 300, 37, 16), (400, 9, 37, 16),
+                                                             (9000, 8000, 150, 16), (9000, 10, 70, 16),
+                                                             (400, 300, 37, 8), (9000, 8000, 150, 8)])
+def test_knn_equals_numpy_brute_force(n_points, n_valid, n_queries, k):
     """One top-k (400 points) and the two-stage top-k over blocks (9000 points, also with fewer valid points
-    than k), over several query steps with a padded last one."""
+    than k), over several query steps with a padded last one; at k = 16 (shipped) and k = 8 (checkpoints/k8)."""
     rng = np.random.default_rng(0)
     points = rng.uniform(-1, 1, (n_points, 3)).astype(np.float32)
     valid = np.zeros(n_points, bool)
     valid[rng.choice(n_points, n_valid, replace=False)] = True
     queries = rng.uniform(-1.2, 1.2, (n_queries, 3)).astype(np.float32)
-    idx, mask = jax.jit(F.knn, static_argnums=3)(points, valid, queries, 16)
-    ref = brute_knn(points, valid, queries, 16)
+    idx, mask = jax.jit(F.knn, static_argnums=3)(points, valid, queries, k)
+    ref = brute_knn(points, valid, queries, k)
     np.testing.assert_array_equal(np.asarray(mask), ref >= 0)
     np.testing.assert_array_equal(np.where(np.asarray(mask), np.asarray(idx), -1), ref)
 
