@@ -67,7 +67,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--preset", default="small")
     ap.add_argument("--local-k", type=int, default=None,
                     help="neighbours per scale (default: the preset's); another k trains a variant of the preset "
-                         "(named <preset>-k<K>, checkpoints/k<K>; results under runs/k<K>)")
+                         "(named <preset>-k<K>, checkpoints/k<K>, with --views walk checkpoints/walk_k<K>; results "
+                         "under runs/ of the same name)")
     ap.add_argument("--train-examples", type=int, default=2400)
     ap.add_argument("--val-examples", type=int, default=300)
     ap.add_argument("--procedural", type=int, default=120, help="procedural training scenes")
@@ -100,8 +101,9 @@ def main(argv=None) -> dict:
         if args.local_k < 1:
             raise SystemExit(f"--local-k must be >= 1, got {args.local_k}")
         cfg = dataclasses.replace(cfg, name=f"{cfg.name}-k{args.local_k}", local_k=args.local_k)
-    variant = "walk" if walk else f"k{cfg.local_k}" if cfg != M.preset(args.preset) else None
-    # never overwrite the shipped checkpoint and its docs with another model
+    # never overwrite the shipped checkpoint and its docs with another model: e.g. walk, k8, walk_k8, paper
+    variant = "_".join(([args.preset] if args.preset != "small" else []) + (["walk"] if walk else [])
+                       + ([f"k{cfg.local_k}"] if cfg != M.preset(args.preset) else []))
     args.out = args.out or str(ROOT / "checkpoints" / (f"{variant}/occupancy_small" if variant else "occupancy_small"))
     args.docs = args.docs or str(ROOT / (f"runs/{variant}" if variant else "docs"))
     if args.smoke:
