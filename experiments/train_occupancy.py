@@ -4,9 +4,9 @@
     python experiments/train_occupancy.py --smoke          # a 2-minute check of the whole pipeline
     python experiments/train_occupancy.py --evaluate checkpoints/occupancy_small   # a checkpoint on the validation
                                                            # set, by query class, against carving
-    python experiments/train_occupancy.py --views walk --procedural 200 --budget-min 30
+    python experiments/train_occupancy.py --views walk --procedural 200 --budget-min 30 --out OUT
                                                            # the model trained on the agent's own walks
-                                                           # (checkpoints/walk; results under runs/walk)
+                                                           # (OUT = checkpoints/walk/occupancy_small)
     python experiments/train_occupancy.py --local-k 8      # the preset with 8 neighbours per scale
                                                            # (checkpoints/k8; results under runs/k8)
 
@@ -79,11 +79,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--budget-min", type=float, default=48.0, help="stop training after this many minutes")
     ap.add_argument("--cache", default=str(ROOT / "runs" / "occupancy_data"))
-    ap.add_argument("--run-dir", default=str(ROOT / "runs" / "occupancy_train"))
-    ap.add_argument("--out", default=None, help="checkpoint path (default: checkpoints/occupancy_small for "
-                                                  "--views targets, checkpoints/walk/occupancy_small for walk)")
-    ap.add_argument("--docs", default=None, help="where the results and loss curve go (default: docs/ for "
-                                                   "--views targets, runs/walk for walk)")
+    ap.add_argument("--run-dir", default=None, help="resumable training state (default: runs/occupancy_train, "
+                                                     "or runs/occupancy_train_<variant>)")
+    ap.add_argument("--out", default=None, help="checkpoint path (default: checkpoints/occupancy_small for the "
+                                                  "shipped recipe, checkpoints/<variant>/occupancy_small otherwise)")
+    ap.add_argument("--docs", default=None, help="where the results and loss curve go (default: docs/ for the "
+                                                   "shipped recipe, runs/<variant> for any other)")
     ap.add_argument("--smoke", action="store_true", help="tiny data and 60 steps, outputs under runs/smoke")
     ap.add_argument("--views", choices=("targets", "walk"), default="targets",
                     help="how the examples' views are drawn (magijax.occupancy.data): targets = 1-32 random views "
@@ -101,11 +102,11 @@ def main(argv=None) -> dict:
         if args.local_k < 1:
             raise SystemExit(f"--local-k must be >= 1, got {args.local_k}")
         cfg = dataclasses.replace(cfg, name=f"{cfg.name}-k{args.local_k}", local_k=args.local_k)
-    # never overwrite the shipped checkpoint and its docs with another model: e.g. walk, k8, walk_k8, paper
-    variant = "_".join(([args.preset] if args.preset != "small" else []) + (["walk"] if walk else [])
-                       + ([f"k{cfg.local_k}"] if cfg != M.preset(args.preset) else []))
+    variant = variant_name(ap, args, cfg != M.preset(args.preset))
+    # the default outputs of any recipe but the shipped one never overwrite the shipped checkpoint and its docs
     args.out = args.out or str(ROOT / "checkpoints" / (f"{variant}/occupancy_small" if variant else "occupancy_small"))
     args.docs = args.docs or str(ROOT / (f"runs/{variant}" if variant else "docs"))
+    args.run_dir = args.run_dir or str(ROOT / "runs" / (f"occupancy_train_{variant}" if variant else "occupancy_train"))
     if args.smoke:
         args.train_examples, args.val_examples, args.procedural, args.steps = 40, 12, 4, 60
         args.cache, args.run_dir = str(ROOT / "runs" / "smoke" / "data"), str(ROOT / "runs" / "smoke" / "train")
@@ -192,6 +193,20 @@ def class_table(ev: dict) -> str:
                      " | ".join(f"{ev[n][c]['bce']:.3f}" for n in names) +
                      f" | {m['precision']:.3f} / {m['recall']:.3f} |")
     return "\n".join(lines)
+
+
+RECIPE_FLAGS = ("train_examples", "val_examples", "procedural", "steps", "batch", "queries", "lr", "seed")
+
+
+def variant_name(ap, args, other_k: bool) -> str:
+    """"" for the shipped recipe (every flag that shapes the model or its results at its default), else a
+    folder name for the run's outputs: the preset if not small, ``walk``, ``k<K>``, then ``<flag><value>`` of
+    each other changed flag, joined by "_" (e.g. ``walk_k8``, ``seed1``)."""
+    parts = ([args.preset] if args.preset != "small" else []) + (["walk"] if args.views == "walk" else [])
+    parts += [f"k{args.local_k}"] if other_k else []
+    parts += [f"{f.replace('_', '')}{getattr(args, f):g}" for f in RECIPE_FLAGS
+              if getattr(args, f) != ap.get_default(f)]
+    return "_".join(parts)
 
 
 def argv_for_record(args) -> list[str]:
