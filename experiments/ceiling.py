@@ -41,7 +41,7 @@ from magijax.camera import Camera
 from magijax.config import PRESETS
 from magijax.grid import write_atomic
 from magijax.metrics import CoverageTracker
-from magijax.scene import SPLITS, clear_of_geometry, distance_to_mesh, load_scene
+from magijax.scene import SPLITS, clear_of_geometry, load_scene, segment_clearance
 from magijax.sensor import backproject_each, capture_depth, segment_hits_mesh
 from magijax.summary import machine, update_page
 
@@ -74,18 +74,17 @@ def all_poses(scene) -> tuple[np.ndarray, int, int]:
 def safety_radius(scene, seed: int = 0) -> float:
     """The planner's safety radius of an episode with ``seed`` at the cpu preset: `ExploreConfig.safety_radii`
     median proxy radii (the rule of `explore`)."""
-    from magijax.gaussians import radii_from_knn, sample_proxies
+    from magijax.gaussians import median_proxy_radius
 
     cfg = PRESETS["cpu"]
-    proxies = sample_proxies(scene.scene_box[0], scene.scene_box[1], cfg.n_proxies, seed=seed)
-    return float(cfg.safety_radii * np.median(radii_from_knn(proxies)))
+    return float(cfg.safety_radii * median_proxy_radius(scene.scene_box[0], scene.scene_box[1], cfg.n_proxies, seed))
 
 
 def reachable_cells(scene, start: int, clearance: float = 0.0) -> np.ndarray:
     """``[nx, ny, nz]`` bool: the cells the drone reaches from start pose ``start`` by moves the simulator
     allows (module docstring); the start's own cell included. ``clearance > 0``: a move must also keep that
-    distance from the mesh along its segment ahead of the start (32 points; `scene.distance_to_mesh`, within
-    its sample spacing; the simulator tests the ray ahead only, so it lets a move graze a wall)."""
+    distance from the mesh along its segment ahead of the start (`scene.segment_clearance`, within its
+    sample spacing; the simulator tests the ray ahead only, so it lets a move graze a wall)."""
     centre = scene_action_space(scene).cell_centres
     shape = tuple(int(n) for n in scene.grid_shape)
     seen = np.zeros(shape, bool)
@@ -105,9 +104,8 @@ def reachable_cells(scene, start: int, clearance: float = 0.0) -> np.ndarray:
             break
         a, b = centre(src), centre(dst)
         ok = ~np.asarray(segment_hits_mesh(scene, a, b, margin), bool)
-        if clearance > 0:  # points ahead of the start only, as `actions.segment_blocked` (t > 0)
-            along = a[:, None] + np.linspace(0.0, 1.0, 33)[None, 1:, None] * (b - a)[:, None]
-            ok &= distance_to_mesh(scene.mesh, along)[0].reshape(len(a), -1).min(1) >= clearance
+        if clearance > 0:
+            ok &= segment_clearance(scene.mesh, a, b)[0] >= clearance
         dst = np.unique(dst[ok], axis=0)
         seen[tuple(dst.T)] = True
         front = dst

@@ -33,7 +33,7 @@ from magijax.actions import DRONE_ACTIONS, WHEELED_ACTIONS, moves_blocked
 from magijax.config import add_arguments, overrides_from
 from magijax.explore import blocking, explore_batch
 from magijax.gaussians import OCCUPIED
-from magijax.scene import distance_to_mesh, load_scene
+from magijax.scene import load_scene, segment_clearance
 from magijax.sensor import first_hits
 from magijax.truth import mesh_occupancy
 
@@ -99,9 +99,7 @@ def main():
                 sel = np.flatnonzero((log[-1]["opacity"] > OCCUPIED) & (dist < safety) & (t_seg > 0))
                 sel = sel[np.argsort(dist[sel])][:3]
                 truth = truth_fn()(means[sel].astype(np.float64))
-                along = a0 + np.linspace(0.0, 1.0, 33)[1:, None] * (a1 - a0)  # ahead of the start, as the test
-                dmesh, spacing = distance_to_mesh(scene.mesh, along)
-                clear = float(dmesh.min())
+                clear, spacing = segment_clearance(scene.mesh, a0, a1)
                 line = (f"  {names[j]} (true clearance of the move {clear:.2f} m +- {spacing:.2f}, simulator margin "
                         f"{0.5 * scene.ground_clearance:.2f} m): " + "; ".join(
                             f"proxy {i} {dist[i]:.2f} m from it, opacity {log[-1]['opacity'][i]:.2f}, carved free "

@@ -168,3 +168,10 @@ def radii_from_knn(means) -> np.ndarray:
         return np.zeros(len(pts), np.float32)
     dist, _ = cKDTree(pts).query(pts, k=2)
     return (0.5 * dist[:, 1]).astype(np.float32)
+
+
+def median_proxy_radius(lo, hi, n: int, seed: int = 0) -> float:
+    """The median `radii_from_knn` radius (metres) of the ``n`` proxies `sample_proxies` draws in the box
+    ``lo``-``hi`` with ``seed``: the unit of the radius rules (`ExploreConfig.tolerance_radii`, ``safety_radii``)
+    for code that needs the unit without an episode's proxies."""
+    return float(np.median(radii_from_knn(sample_proxies(lo, hi, n, seed=seed))))

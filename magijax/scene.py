@@ -435,6 +435,16 @@ def distance_to_mesh(mesh: trimesh.Trimesh, points, n: int = 400_000) -> tuple[n
     return np.asarray(dist, np.float64), float(np.sqrt(mesh.area / n))
 
 
+def segment_clearance(mesh: trimesh.Trimesh, a, b, n: int = 32) -> tuple[np.ndarray, float]:
+    """(``[...]`` the smallest `distance_to_mesh` of ``n`` points evenly spaced along each segment ``a -> b``
+    (``[..., 3]`` each) ahead of its start, ``a`` itself left out as `actions.segment_blocked` leaves out
+    ``t = 0``; the samples' spacing): how close a straight move comes to the mesh."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    along = a[..., None, :] + np.linspace(0.0, 1.0, n + 1)[1:, None] * (b - a)[..., None, :]
+    dist, spacing = distance_to_mesh(mesh, along)
+    return dist.reshape(along.shape[:-1]).min(-1), spacing
+
+
 def _surface_tree(mesh: trimesh.Trimesh, n: int):
     """A kd-tree of ``n`` area-weighted surface samples (seed 0) and the mesh's vertices."""
     from scipy.spatial import cKDTree

@@ -54,7 +54,7 @@ from scipy.spatial import cKDTree
 
 from ..actions import DRONE_DELTAS, grid_shape, scene_action_space
 from ..camera import Camera, look_at
-from ..gaussians import radii_from_knn, sample_proxies
+from ..gaussians import median_proxy_radius
 from ..scene import Scene, clear_of_geometry, load_scene, make_intersector
 from ..sensor import DEFAULT_MAX_RANGE_FRACTION, capture_depth
 from ..truth import SHELL_FRACTION, mesh_occupancy
@@ -425,8 +425,7 @@ def carving_tolerance(task: Task, dcfg: DataConfig) -> float:
     if dcfg.tolerance_radii == 0:
         return task.shell
     lo, hi = task.scene.scene_box
-    unit = float(np.median(radii_from_knn(sample_proxies(lo, hi, dcfg.tolerance_proxies, seed=0))))
-    return dcfg.tolerance_radii * unit
+    return dcfg.tolerance_radii * median_proxy_radius(lo, hi, dcfg.tolerance_proxies, seed=0)
 
 
 def draw_queries(task: Task, n: int, rng) -> tuple[np.ndarray, np.ndarray]:
