@@ -17,6 +17,15 @@ if not os.environ.get("MAGIJAX_COMPILE_CACHE"):
     atexit.register(shutil.rmtree, os.environ["MAGIJAX_COMPILE_CACHE"], ignore_errors=True)
 
 
+# and turn the cache on in the test processes too, for every compile however short: the subprocesses a test
+# starts (grid workers, the CLI) and the other xdist worker then load what one process compiled
+from magijax.config import enable_compilation_cache  # noqa: E402
+
+enable_compilation_cache()
+import jax  # noqa: E402
+
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+
 # one JAX device per process in the tests (the CLI and grid workers would split the CPU into one per core,
 # `config.use_host_devices`), so that every process a test compares runs the same compiled programs
 os.environ.setdefault("MAGIJAX_HOST_DEVICES", "1")
@@ -26,6 +35,18 @@ def square_mesh(half: float = 50.0, z: float = 0.0) -> trimesh.Trimesh:
     """Two triangles spanning [-half, half]^2 at height z, normal +Z."""
     v = np.array([[-half, -half, z], [half, -half, z], [half, half, z], [-half, half, z]])
     return trimesh.Trimesh(v, np.array([[0, 1, 2], [0, 2, 3]]), process=False)
+
+
+def experiment_script(name: str):
+    """The module of ``experiments/<name>.py`` (the scripts are not a package)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
 def write_mesh(tmp_path, mesh: trimesh.Trimesh, name: str, suffix: str = ".ply", settings=None):
@@ -41,3 +62,14 @@ def write_mesh(tmp_path, mesh: trimesh.Trimesh, name: str, suffix: str = ".ply",
 @pytest.fixture(scope="session")
 def castle():
     return load_scene("castle_60m")
+
+
+# the files that compile most, first: xdist (--dist loadfile) hands out files in this order, so the two workers
+# start on the longest and finish together (seconds of one file on a 2-core machine, 2026-12-17)
+HEAVY_FIRST = ("test_batch", "test_ablate", "test_share", "test_planner", "test_imagine", "test_occupancy_train",
+               "test_explore", "test_gain", "test_splat")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
+    items.sort(key=lambda it: rank.get(it.module.__name__.rsplit(".", 1)[-1], len(rank)))

@@ -3,7 +3,6 @@ ablation equals separate runs cell by cell; the tables are recomputed from the r
 perfect-imagination backend answers for never-seen proxies; the wheeled robot's episode moves as its action
 space says."""
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -13,6 +12,7 @@ import numpy as np
 
 import pytest
 
+from conftest import experiment_script
 from magijax import explore, explore_batch
 from magijax.explore import compiled_programs
 from magijax.gaussians import OCCUPIED
@@ -25,15 +25,8 @@ from magijax.summary import compact, load_results, mean_std, paired, save_result
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _script(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-ablate = _script("ablate")
-benchmark = _script("benchmark")
+ablate = experiment_script("ablate")
+benchmark = experiment_script("benchmark")
 
 
 def test_batched_ablation_equals_separate_runs_and_tables_come_from_the_files(tmp_path):
@@ -232,51 +225,6 @@ def test_benchmarks_page_shows_the_tables_of_the_committed_result_files():
         assert len(lines) > 5, f
         missing = [ln for ln in lines if ln not in page]
         assert not missing, f"{f.name}: regenerate docs/benchmarks.md's tables ({missing[:2]})"
-    ceiling = _script("ceiling").table(json.loads((results / "ceiling.json").read_text()))
+    ceiling = experiment_script("ceiling").table(json.loads((results / "ceiling.json").read_text()))
     assert all(ln in page for ln in ceiling.splitlines() if ln.startswith("| "))
 
-
-def test_imagination_probe_reads_episodes_without_changing_them():
-    """`experiments/imagination.py`'s probe on a tiny episode: the episode is the one `explore` gives without
-    a probe (coverage, actions, gains); the imagined gain the probe renders for the executed move is the gain
-    the search planned for it; a candidate's added coverage is a share in [0, 1]; the novelty taken while
-    hidden or outside the view is part of all the novelty taken; the uncovered samples' states add up to 1."""
-    probe_mod = _script("imagination")
-    spec = dict(scene="castle_60m", policy="magician", seed=0, start=0)
-    plain = explore_batch([spec], 4, "tiny")[0]
-    probe = probe_mod.Probe(1, diagnose_every=2)
-    seen = explore_batch([spec], 4, "tiny", probe=probe)[0]
-    np.testing.assert_array_equal(seen.coverage, plain.coverage)
-    np.testing.assert_array_equal(seen.actions, plain.actions)
-    np.testing.assert_array_equal(seen.gains, plain.gains)
-    rows = probe.rows[0]
-    assert [r["t"] for r in rows] == list(range(5))
-    for t, r in enumerate(rows[:-1]):
-        a = int(seen.actions[t])
-        np.testing.assert_allclose(r["imag_gain"][a], seen.gains[t], rtol=1e-5, atol=1e-3)
-        added = np.array(r["real_added"])
-        assert np.all((added >= 0) & (added <= 1))
-        assert np.isclose(r["coverage"], seen.coverage[t])
-        assert r["lost_hidden"] + r["lost_outside"] <= r["lost"] + 1e-3
-    assert [d["t"] for d in probe.diagnoses[0]] == [0, 2, 4]
-    d = probe.diagnoses[0][-1]
-    assert np.isclose(sum(d[k] for k in probe_mod.STATES), 1.0)
-    # the occupancy accuracy: every proxy in exactly one class; per answer source, the confusion counts add up
-    # to the truly occupied ones of the class; pooled BCE is the mean of the per-proxy losses
-    acc = d["accuracy"]
-    total = sum(acc[c]["n"] for c in probe_mod.STATES)
-    assert total == seen.config["n_proxies"]
-    for c in probe_mod.STATES:
-        for src in ("learned", "carving"):
-            r = acc[c][src]
-            assert r["tp"] + r["fn"] == acc[c]["occupied"] and r["tp"] + r["fp"] <= acc[c]["n"]
-            assert r["bce_sum"] >= 0
-    pooled = probe_mod.pooled_accuracy([dict(diagnoses=probe.diagnoses[0])])
-    for c in probe_mod.STATES:
-        nn = sum(x["accuracy"][c]["n"] for x in probe.diagnoses[0])
-        want = sum(x["accuracy"][c]["learned"]["bce_sum"] for x in probe.diagnoses[0]) / max(nn, 1)
-        assert np.isclose(pooled[c]["learned"]["bce"], want) and np.isclose(pooled[c]["share"] * 3 * total, nn)
-    # carving answers 0.5 where it has no evidence: its BCE there is exactly log 2
-    for c in ("never_seen", "no_evidence"):
-        if acc[c]["n"]:
-            assert np.isclose(acc[c]["carving"]["bce_sum"] / acc[c]["n"], np.log(2), rtol=1e-6)

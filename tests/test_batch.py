@@ -11,7 +11,8 @@ import time
 import numpy as np
 import pytest
 
-from magijax.explore import batch_rows, compiled_programs, explore, explore_batch, padded_size
+from conftest import experiment_script
+from magijax.explore import batch_rows, compiled_programs, explore_batch, padded_size
 from magijax.grid import load_records, resolve_jobs, run_grid
 
 TIMING = ("wall_s", "compile_s", "plan_s", "step_s", "batch")
@@ -33,11 +34,15 @@ MIXED = [dict(scene="castle_60m", policy="magician", seed=0, n_beams=3, horizon=
 
 
 def test_batch_equals_each_episode_alone_and_compiles_once():
+    """Each episode of a batch that mixes scenes, policies and (N_b, N_d, N_f) is the episode alone. Alone here
+    means in a batch of its own compiled for the batch's static sizes (3, 3) (one compiled program for the
+    four, with the learned backend); that an episode compiled for its own cell equals it masked in a larger
+    one is test_ablate's batched ablation (every cell, greedy included, alone against the batch)."""
     step = compiled_programs()["step"]
     eps = explore_batch(MIXED, steps=3, preset="tiny")
     assert [e.batch for e in eps] == [4] * 4
     for spec, ep in zip(MIXED, eps):
-        alone = explore(**spec, steps=3, preset="tiny")
+        alone = explore_batch([spec], steps=3, preset="tiny", max_sizes=(3, 3))[0]
         assert alone.batch == 1
         same_episode(ep.metrics(), alone.metrics())
     assert eps[0].config["n_beams"] == 3 and eps[1].config["replan_every"] == 2
@@ -49,6 +54,53 @@ def test_batch_equals_each_episode_alone_and_compiles_once():
     other[0]["horizon"], other[2]["policy"] = 1, "magician"
     explore_batch(other, steps=1, preset="tiny")
     assert step._cache_size() == n
+
+
+def test_imagination_probe_reads_episodes_without_changing_them():
+    """`explore_batch`'s probe, `experiments/imagination.py`'s, on a tiny episode (the learned backend at
+    (N_b, N_d) = (3, 3), the alone program of the test above): the episode is the one `explore` gives without
+    a probe (coverage, actions, gains); the imagined gain the probe renders for the executed move is the gain
+    the search planned for it; a candidate's added coverage is a share in [0, 1]; the novelty taken while
+    hidden or outside the view is part of all the novelty taken; the uncovered samples' states add up to 1."""
+    probe_mod = experiment_script("imagination")
+    spec = dict(scene="castle_60m", policy="magician", seed=0, start=0)
+    plain = explore_batch([spec], 4, "tiny")[0]
+    probe = probe_mod.Probe(1, diagnose_every=2)
+    seen = explore_batch([spec], 4, "tiny", probe=probe)[0]
+    np.testing.assert_array_equal(seen.coverage, plain.coverage)
+    np.testing.assert_array_equal(seen.actions, plain.actions)
+    np.testing.assert_array_equal(seen.gains, plain.gains)
+    rows = probe.rows[0]
+    assert [r["t"] for r in rows] == list(range(5))
+    for t, r in enumerate(rows[:-1]):
+        a = int(seen.actions[t])
+        np.testing.assert_allclose(r["imag_gain"][a], seen.gains[t], rtol=1e-5, atol=1e-3)
+        added = np.array(r["real_added"])
+        assert np.all((added >= 0) & (added <= 1))
+        assert np.isclose(r["coverage"], seen.coverage[t])
+        assert r["lost_hidden"] + r["lost_outside"] <= r["lost"] + 1e-3
+    assert [d["t"] for d in probe.diagnoses[0]] == [0, 2, 4]
+    d = probe.diagnoses[0][-1]
+    assert np.isclose(sum(d[k] for k in probe_mod.STATES), 1.0)
+    # the occupancy accuracy: every proxy in exactly one class; per answer source, the confusion counts add up
+    # to the truly occupied ones of the class; pooled BCE is the mean of the per-proxy losses
+    acc = d["accuracy"]
+    total = sum(acc[c]["n"] for c in probe_mod.STATES)
+    assert total == seen.config["n_proxies"]
+    for c in probe_mod.STATES:
+        for src in ("learned", "carving"):
+            r = acc[c][src]
+            assert r["tp"] + r["fn"] == acc[c]["occupied"] and r["tp"] + r["fp"] <= acc[c]["n"]
+            assert r["bce_sum"] >= 0
+    pooled = probe_mod.pooled_accuracy([dict(diagnoses=probe.diagnoses[0])])
+    for c in probe_mod.STATES:
+        nn = sum(x["accuracy"][c]["n"] for x in probe.diagnoses[0])
+        want = sum(x["accuracy"][c]["learned"]["bce_sum"] for x in probe.diagnoses[0]) / max(nn, 1)
+        assert np.isclose(pooled[c]["learned"]["bce"], want) and np.isclose(pooled[c]["share"] * 3 * total, nn)
+    # carving answers 0.5 where it has no evidence: its BCE there is exactly log 2
+    for c in ("never_seen", "no_evidence"):
+        if acc[c]["n"]:
+            assert np.isclose(acc[c]["carving"]["bce_sum"] / acc[c]["n"], np.log(2), rtol=1e-6)
 
 
 def test_padding_keeps_two_episodes_per_device():
@@ -144,5 +196,5 @@ def test_ctrl_c_stops_a_grid_with_one_line_and_it_resumes(tmp_path):
     assert proc.returncode == 130 and "Traceback" not in err, err[-2000:]
     assert "interrupted:" in err and "rerun the same command to resume" in err
     assert 1 <= len(list((out / "episodes").rglob("*.json"))) < len(grid)
-    done = run_grid(grid, out, steps=3, preset="tiny", batch_size=4, progress=False)
+    done = run_grid(grid, out, steps=3, preset="tiny", batch_size=2, progress=False)  # other batches
     assert [r["spec"]["seed"] for r in done] == [0, 1, 0, 2, 3, 4, 5, 6, 7]
