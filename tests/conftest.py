@@ -66,8 +66,8 @@ def castle():
 
 # the files that compile most, first: xdist (--dist loadfile) hands out files in this order, so the two workers
 # start on the longest and finish together (seconds of one file on a 2-core machine, 2026-12-17)
-HEAVY_FIRST = ("test_batch", "test_ablate", "test_share", "test_planner", "test_imagine", "test_occupancy_train",
-               "test_explore", "test_gain", "test_splat")
+HEAVY_FIRST = ("test_batch", "test_share", "test_occupancy_train", "test_ablate", "test_planner", "test_imagine",
+               "test_gain", "test_explore", "test_splat", "test_occupancy_model")
 
 
 def pytest_collection_modifyitems(items):
