@@ -65,7 +65,8 @@ def castle():
 
 
 # the files that compile most, first: xdist (--dist loadfile) hands out files in this order, so the two workers
-# start on the longest and finish together (seconds of one file on a 2-core machine, 2026-12-17)
+# start on the longest and finish together (longest first by their measured time on a 2-core machine: test_batch
+# ~300 s, test_share ~140, test_occupancy_train ~140, test_ablate ~125, test_planner ~125, 2026-12-17)
 HEAVY_FIRST = ("test_batch", "test_share", "test_occupancy_train", "test_ablate", "test_planner", "test_imagine",
                "test_gain", "test_explore", "test_splat", "test_occupancy_model")
 
