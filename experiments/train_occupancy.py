@@ -76,6 +76,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--batch", type=int, default=4, help="examples per step")
     ap.add_argument("--queries", type=int, default=512, help="queries per example per step")
     ap.add_argument("--lr", type=float, default=2e-3)
+    ap.add_argument("--occupied-weight", type=float, default=1.0,
+                    help="loss weight of the occupied queries no ray has evidence for (never seen or occluded)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--budget-min", type=float, default=48.0, help="stop training after this many minutes")
     ap.add_argument("--cache", default=str(ROOT / "runs" / "occupancy_data"))
@@ -118,7 +120,8 @@ def main(argv=None) -> dict:
     dcfg = D.DataConfig(global_points=cfg.global_points, local_k=cfg.local_k, local_scales=cfg.local_scales,
                         downsample=cfg.downsample, **(D.WALK_DATA if walk else {}))
     tcfg = T.TrainConfig(steps=args.steps, batch_examples=args.batch, queries_per_example=args.queries, lr=args.lr,
-                         seed=args.seed, eval_every=400 if not args.smoke else 30, eval_examples=48)
+                         occupied_weight=args.occupied_weight, seed=args.seed,
+                         eval_every=400 if not args.smoke else 30, eval_examples=48)
     print(f"config: {cfg}\ndata: {dcfg}\ntrain: {tcfg}\nload average at start: {load_average()}", flush=True)
 
     if args.evaluate:
@@ -195,7 +198,8 @@ def class_table(ev: dict) -> str:
     return "\n".join(lines)
 
 
-RECIPE_FLAGS = ("train_examples", "val_examples", "procedural", "steps", "batch", "queries", "lr", "seed")
+RECIPE_FLAGS = ("train_examples", "val_examples", "procedural", "steps", "batch", "queries", "lr", "occupied_weight",
+                "seed")
 
 
 def variant_name(ap, args, other_k: bool) -> str:

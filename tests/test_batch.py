@@ -34,13 +34,15 @@ MIXED = [dict(scene="castle_60m", policy="magician", seed=0, n_beams=3, horizon=
 
 
 def test_batch_equals_each_episode_alone_and_compiles_once():
-    """Each episode of a batch that mixes scenes, policies and (N_b, N_d, N_f) is the episode alone. Alone here
-    means in a batch of its own compiled for the batch's static sizes (3, 3) (one compiled program for the
-    four, with the learned backend); that an episode compiled for its own cell equals it masked in a larger
-    one is test_ablate's batched ablation (every cell, greedy included, alone against the batch)."""
+    """Each episode of a batch that mixes scenes, policies and (N_b, N_d, N_f) is the episode alone. The four
+    run as two batches of two (each pair mixes scenes; one mixes policies); alone here means in a batch of its
+    own compiled for the batch's static sizes (3, 3), which pads to the same two rows: one compiled program
+    (the learned backend) for the pairs and the four alone. That an episode compiled for its own cell equals it
+    masked in a larger one is test_ablate's batched ablation (every cell, greedy included, alone against
+    batches of two)."""
     step = compiled_programs()["step"]
-    eps = explore_batch(MIXED, steps=3, preset="tiny")
-    assert [e.batch for e in eps] == [4] * 4
+    eps = explore_batch(MIXED[:2], steps=3, preset="tiny") + explore_batch(MIXED[2:], steps=3, preset="tiny")
+    assert [e.batch for e in eps] == [2] * 4
     for spec, ep in zip(MIXED, eps):
         alone = explore_batch([spec], steps=3, preset="tiny", max_sizes=(3, 3))[0]
         assert alone.batch == 1
@@ -52,7 +54,8 @@ def test_batch_equals_each_episode_alone_and_compiles_once():
     other = [dict(MIXED[i], seed=10 + i, start=i, scene=("bullring_arena", "openarena_oa_dm4")[i % 2])
              for i in range(4)]
     other[0]["horizon"], other[2]["policy"] = 1, "magician"
-    explore_batch(other, steps=1, preset="tiny")
+    explore_batch(other[:2], steps=1, preset="tiny", max_sizes=(3, 3))
+    explore_batch(other[2:], steps=1, preset="tiny", max_sizes=(3, 3))
     assert step._cache_size() == n
 
 

@@ -92,6 +92,26 @@ def test_a_few_train_steps_reduce_the_loss_on_a_tiny_fixed_batch(tiny_data):
     assert after < 0.8 * before, (before, after)
 
 
+def test_query_loss_weights_the_occupied_queries_no_ray_has_evidence_for():
+    """The offline loss against float64: smoothed targets, weight ``occupied_weight`` on occupied queries with
+    no carving count (free and surface counts both 0), 1 elsewhere, a weighted mean; 1 = the plain mean."""
+    rng = np.random.default_rng(3)
+    logits = rng.normal(0, 2, 200).astype(np.float32)
+    labels = rng.integers(0, 2, 200)
+    n_free, n_surface = rng.integers(0, 2, 200) * rng.integers(0, 3, 200), rng.integers(0, 2, 200)
+    p = 1.0 / (1.0 + np.exp(-logits.astype(np.float64)))
+    for w in (1.0, 1.5):
+        tcfg = T.TrainConfig(occupied_weight=w)
+        t = labels * (1 - tcfg.label_smoothing) + 0.5 * tcfg.label_smoothing
+        bce = -(t * np.log(p) + (1 - t) * np.log1p(-p))
+        weight = np.where((labels == 1) & (n_free == 0) & (n_surface == 0), w, 1.0)
+        got = float(T.query_loss(tcfg, jnp.asarray(logits), labels, n_free, n_surface))
+        assert got == pytest.approx(np.sum(weight * bce) / np.sum(weight), rel=1e-5)
+    assert np.sum((labels == 1) & (n_free == 0) & (n_surface == 0)) > 20  # the weight did apply
+    with pytest.raises(ValueError, match="occupied_weight"):
+        T.TrainConfig(occupied_weight=0.0)
+
+
 def test_metrics_on_a_hand_checked_case():
     prob = np.array([0.9, 0.2, 0.6, 0.5, 0.1])
     labels = np.array([1, 1, 0, 1, 0])

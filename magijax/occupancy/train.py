@@ -57,9 +57,15 @@ class TrainConfig:
     translate: float = 0.3       # max XY shift, scene-box units (S / 2)
     evidence_dropout: float = 0.3
     label_smoothing: float = 0.05  # targets 0.025 / 0.975: held-out scenes punish overconfidence
+    occupied_weight: float = 1.0  # loss weight of the occupied queries without ray evidence (never seen or
+    #                               occluded; 1 = unweighted): > 1 moves the 0.5 decision towards "occupied"
     eval_every: int = 500
     eval_examples: int = 96      # validation examples used by the periodic evaluations (all at the end)
     checkpoint_every_s: float = 180.0
+
+    def __post_init__(self):
+        if not self.occupied_weight > 0:
+            raise ValueError(f"occupied_weight must be > 0, got {self.occupied_weight}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -78,6 +84,18 @@ def bce_with_logits(logits, labels, weights=None) -> jax.Array:
     if weights is None:
         return jnp.mean(loss)
     return jnp.sum(loss * weights) / jnp.maximum(jnp.sum(weights), 1.0)
+
+
+def query_loss(tcfg: TrainConfig, logits, labels, n_free, n_surface) -> jax.Array:
+    """The offline loss of one example's queries: BCE of ``logits [q]`` against ``labels [q]`` in {0, 1}
+    smoothed by ``tcfg.label_smoothing``, the occupied queries without ray evidence (``n_free == n_surface
+    == 0``: never seen or occluded) weighted ``tcfg.occupied_weight`` and the rest 1 (a weighted mean)."""
+    label = jnp.asarray(labels, jnp.float32)
+    target = label * (1.0 - tcfg.label_smoothing) + 0.5 * tcfg.label_smoothing
+    if tcfg.occupied_weight == 1.0:
+        return bce_with_logits(logits, target)
+    unobserved = (jnp.asarray(n_free) == 0) & (jnp.asarray(n_surface) == 0)
+    return bce_with_logits(logits, target, 1.0 + (tcfg.occupied_weight - 1.0) * label * unobserved)
 
 
 # ------------------------------------------------------------------------------------ cached batches
@@ -134,9 +152,7 @@ def make_train_step(graphdef, cfg: OccupancyConfig, tcfg: TrainConfig, optimizer
                 logits = example_logits(graphdef, params, cfg, ex, qi, mat, shift, kp)
             else:
                 logits = example_logits(graphdef, params, cfg, ex, qi, evidence_keep=kp)
-            target = ex["labels"][qi].astype(jnp.float32)
-            target = target * (1.0 - tcfg.label_smoothing) + 0.5 * tcfg.label_smoothing
-            return bce_with_logits(logits, target)
+            return query_loss(tcfg, logits, ex["labels"][qi], ex["n_free"][qi], ex["n_surface"][qi])
         return jnp.mean(jax.vmap(one)(batch, q_idx, mats, shifts, keep))
 
     @jax.jit
