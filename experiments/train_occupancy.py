@@ -159,7 +159,7 @@ def main(argv=None) -> dict:
                "history_val": history["val"], "data_config": dcfg.to_dict(), "train_config": tcfg.to_dict()}
     M.save_checkpoint(args.out, cfg, params, meta={k: results[k] for k in (
         "train_scenes", "procedural_scenes", "val_scenes", "train_examples", "steps_done", "data_wall_s",
-        "train_wall_s", "load_average_end", "machine", "shell_fraction", "data_config")} | {
+        "train_wall_s", "load_average_end", "machine", "shell_fraction", "data_config", "train_config")} | {
         "val": {name: summary[name]["all"] for name in summary}})
     docs = Path(args.docs)
     docs.mkdir(parents=True, exist_ok=True)

@@ -46,10 +46,12 @@ def test_greedy_forced_into_a_wall_is_refused_and_never_ends_inside(wall_scene):
     assert np.all(np.diff(ep.coverage) >= 0)
 
 
+# (N_b, N_d) = (2, 3) with the oracle backend: the program of test_ablate's (2, 3) cell, which the
+# persistent compilation cache then serves to these tests
 def test_episode_is_deterministic_for_a_seed():
     scene = load_scene("castle_60m")
-    a = explore(scene, "magician", steps=4, seed=3, preset="tiny", occupancy="oracle", n_beams=2, horizon=2)
-    b = explore(scene, "magician", steps=4, seed=3, preset="tiny", occupancy="oracle", n_beams=2, horizon=2)
+    a = explore(scene, "magician", steps=4, seed=3, preset="tiny", occupancy="oracle", n_beams=2, horizon=3)
+    b = explore(scene, "magician", steps=4, seed=3, preset="tiny", occupancy="oracle", n_beams=2, horizon=3)
     np.testing.assert_array_equal(a.c2w, b.c2w)
     np.testing.assert_array_equal(a.coverage, b.coverage)
     np.testing.assert_array_equal(a.gains, b.gains)
@@ -57,7 +59,7 @@ def test_episode_is_deterministic_for_a_seed():
     # compile once: another seed, start and scene with the same config and shapes trace nothing new
     traces = {k: f._cache_size() for k, f in compiled_programs().items()}
     c = explore("vizdoom_my_way_home", "magician", steps=2, seed=4, start=1, preset="tiny", occupancy="oracle",
-                n_beams=2, horizon=2)
+                n_beams=2, horizon=3)
     assert {k: f._cache_size() for k, f in compiled_programs().items()} == traces
     assert c.compile_s < a.compile_s and c.start == 1
 
@@ -68,7 +70,7 @@ def test_looking_before_moving_keeps_every_move_clear_of_space_never_seen():
     it had flown that move before; with ``look_first_seen = "evidence"`` (the default) also from every proxy with
     no carving evidence; with ``frustum`` or ``never`` the same compiled program runs (run-time settings)."""
     spec = dict(scene="vizdoom_my_way_home", policy="magician", seed=4, start=1, occupancy="oracle", n_beams=2,
-                horizon=2)
+                horizon=3)
 
     def clear_of(rule_spec, evidence):
         log = []
