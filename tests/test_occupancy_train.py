@@ -72,9 +72,15 @@ def test_walk_views_are_single_legal_moves_of_the_agents_pose_grid():
         D.DataConfig(max_views=100, history=32)
 
 
+# one offline training configuration for the tests below: one compiled training step (the persistent
+# compilation cache serves `train`'s own jit of it)
+TCFG = T.TrainConfig(steps=20, batch_examples=2, queries_per_example=256, lr=1e-2, warmup=1, augment=False,
+                     checkpoint_every_s=0.0)
+
+
 def test_a_few_train_steps_reduce_the_loss_on_a_tiny_fixed_batch(tiny_data):
     graphdef, params = init_model(TINY, seed=0)
-    tcfg = T.TrainConfig(steps=20, batch_examples=2, queries_per_example=256, lr=1e-2, warmup=1, augment=False)
+    tcfg = TCFG
     opt = T.make_optimizer(tcfg)
     step = T.make_train_step(graphdef, TINY, tcfg, opt)
     data = {k: jnp.asarray(tiny_data[k]) for k in T._MODEL_KEYS}
@@ -206,8 +212,7 @@ class _Killed(BaseException):
 def test_killed_training_resumes_to_the_same_weights_and_a_stale_state_starts_over(tiny_data, tmp_path,
                                                                                    monkeypatch, capsys):
     graphdef, params = init_model(TINY, seed=3)
-    tcfg = T.TrainConfig(steps=4, batch_examples=2, queries_per_example=64, lr=1e-2, warmup=1,
-                         checkpoint_every_s=0.0)
+    tcfg = TCFG
     ref, ref_hist = T.train(graphdef, params, TINY, tcfg, tiny_data, run_dir=tmp_path / "a", progress=False)
     save = T.save_run_state
 
@@ -224,7 +229,7 @@ def test_killed_training_resumes_to_the_same_weights_and_a_stale_state_starts_ov
     assert "resuming" in capsys.readouterr().out
     for a, b in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(got)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    assert hist["loss"] == ref_hist["loss"] and hist["last_step"] == 4
+    assert hist["loss"] == ref_hist["loss"] and hist["last_step"] == tcfg.steps
     # other data (or other training settings, code): the old state is set aside, training starts over and
     # says why (the same configuration: its compiled step is reused)
     flipped = dict(tiny_data, labels=1 - tiny_data["labels"])
