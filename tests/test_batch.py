@@ -114,8 +114,10 @@ def test_padding_keeps_two_episodes_per_device():
     assert batch_rows(5, 6, 2) == [0, 3, 1, 4, 2] and batch_rows(3, 3, 1) == [0, 1, 2]
 
 
-GRID = [dict(scene=s, policy="magician", seed=k, n_beams=nb, horizon=2, occupancy="carving")
-        for s, k, nb in (("castle_60m", 0, 1), ("castle_60m", 1, 2), ("vizdoom_my_way_home", 0, 2))]
+# one setting, so that every batching of the grid below (batches of two, of one) runs one compiled program,
+# which the grid workers and the CLI load from the compilation cache (masking is tested elsewhere)
+GRID = [dict(scene=s, policy="magician", seed=k, n_beams=2, horizon=2, occupancy="carving")
+        for s, k in (("castle_60m", 0), ("castle_60m", 1), ("vizdoom_my_way_home", 0))]
 
 
 def without_load(rec: dict) -> dict:
@@ -124,7 +126,7 @@ def without_load(rec: dict) -> dict:
 
 @pytest.fixture(scope="module")
 def local_grid(tmp_path_factory):
-    """GRID run locally in batches of two (two batch shapes), and its output folder."""
+    """GRID run locally in batches of two (a pair and one alone), and its output folder."""
     out = tmp_path_factory.mktemp("grid") / "local"
     return run_grid(GRID, out, steps=3, preset="tiny", batch_size=2, progress=False), out
 
