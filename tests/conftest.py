@@ -64,11 +64,13 @@ def castle():
     return load_scene("castle_60m")
 
 
-# the files that compile most, first: xdist (--dist loadfile) hands out files in this order, so the two workers
-# start on the longest and finish together (longest first by their measured time on a 2-core machine: test_batch
-# ~300 s, test_share ~140, test_occupancy_train ~140, test_ablate ~125, test_planner ~125, 2026-12-17)
-HEAVY_FIRST = ("test_batch", "test_share", "test_occupancy_train", "test_ablate", "test_planner", "test_imagine",
-               "test_gain", "test_explore", "test_splat", "test_occupancy_model")
+# the files that take longest, first: xdist (--dist loadfile) hands out files in this order, so the two
+# workers start on the longest and finish together (longest first by their summed test times in a clean-clone
+# run of the whole suite on a 2-core machine, 2026-12-17: test_batch 219 s, test_planner 125,
+# test_occupancy_train 120, test_share 108, test_imagine 104, test_gain 86, test_ablate 83, test_explore 71,
+# test_splat 50, test_occupancy_backends 36; the rest under 36 s each)
+HEAVY_FIRST = ("test_batch", "test_planner", "test_occupancy_train", "test_share", "test_imagine", "test_gain",
+               "test_ablate", "test_explore", "test_splat", "test_occupancy_backends")
 
 
 def pytest_collection_modifyitems(items):

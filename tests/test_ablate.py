@@ -32,16 +32,16 @@ benchmark = experiment_script("benchmark")
 def test_batched_ablation_equals_separate_runs_and_tables_come_from_the_files(tmp_path):
     """Three (N_b, N_d, N_f) cells of an ablation and greedy run as lockstep batches of two of a grid compiled
     for static sizes (3, 3) (`max_sizes`; the cells masked at run time) give each episode exactly as `explore`
-    alone compiled for that cell; two more batches of other pairs of cells with the same static sizes compile
-    nothing new. The tables and paired margins are recomputed from the result file, equal to the per-episode
-    numbers."""
+    alone compiled for that cell; after a first batch of another pair of cells, a second pair with the same
+    static sizes compiles nothing new. The tables and paired margins are recomputed from the result file,
+    equal to the per-episode numbers."""
     cells = [dict(n_beams=2, horizon=3, replan_every=1),
              dict(n_beams=3, horizon=2, replan_every=2), dict(n_beams=3, horizon=3, replan_every=1)]
     specs = [dict(scene="castle_60m", policy="magician", seed=1, start=1, occupancy="oracle", **c) for c in cells]
     specs.append(dict(scene="castle_60m", policy="greedy", seed=1, start=1, occupancy="oracle"))
     records = run_grid(specs, tmp_path / "grid", steps=3, preset="tiny", batch_size=2, progress=False,
                        max_sizes=(3, 3))
-    assert {r["batch"] for r in records} == {2}  # two lockstep batches, one compiled step
+    assert {r["batch"] for r in records} == {2}  # two lockstep batches of two
     keys = ("coverage", "c2w", "actions", "gains", "refused", "auc", "final_coverage")
     for spec, rec in zip(specs, records):
         solo = explore(spec["scene"], spec["policy"], steps=3, seed=1, start=1, preset="tiny",

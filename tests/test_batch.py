@@ -43,14 +43,15 @@ def test_batch_equals_each_episode_alone_and_compiles_once():
     step = compiled_programs()["step"]
     eps = explore_batch(MIXED[:2], steps=3, preset="tiny") + explore_batch(MIXED[2:], steps=3, preset="tiny")
     assert [e.batch for e in eps] == [2] * 4
+    n = step._cache_size()
     for spec, ep in zip(MIXED, eps):
         alone = explore_batch([spec], steps=3, preset="tiny", max_sizes=(3, 3))[0]
         assert alone.batch == 1
         same_episode(ep.metrics(), alone.metrics())
     assert eps[0].config["n_beams"] == 3 and eps[1].config["replan_every"] == 2
     assert len(set(map(tuple, (e.actions for e in eps)))) > 1  # the episodes did differ
-    # other scenes, seeds, starts and settings within the batch's maxima reuse the compiled step
-    n = step._cache_size()
+    assert step._cache_size() == n  # the four alone ran the pairs' program
+    # other scenes, seeds, starts and settings at the same static sizes reuse the compiled step
     other = [dict(MIXED[i], seed=10 + i, start=i, scene=("bullring_arena", "openarena_oa_dm4")[i % 2])
              for i in range(4)]
     other[0]["horizon"], other[2]["policy"] = 1, "magician"

@@ -73,9 +73,26 @@ def test_walk_views_are_single_legal_moves_of_the_agents_pose_grid():
 
 
 # one offline training configuration for the tests below: one compiled training step (the persistent
-# compilation cache serves `train`'s own jit of it)
+# compilation cache serves `train`'s own jit of it); augmentation off, its transform is tested on its own
 TCFG = T.TrainConfig(steps=20, batch_examples=2, queries_per_example=256, lr=1e-2, warmup=1, augment=False,
                      checkpoint_every_s=0.0)
+
+
+def test_augmentation_is_a_yaw_rotation_a_mirror_and_a_horizontal_shift():
+    """`train._augment` against analytic geometry: ``mat`` keeps the Z axis and lengths (a rotation about Z,
+    mirrored in X half of the time: det -1), the shift is horizontal and within ``translate``."""
+    mats, shifts = jax.jit(jax.vmap(lambda k: T._augment(k, 0.3)))(jax.random.split(jax.random.PRNGKey(0), 400))
+    mats, shifts = np.asarray(mats, np.float64), np.asarray(shifts, np.float64)
+    np.testing.assert_allclose(np.einsum("nij,nkj->nik", mats, mats), np.broadcast_to(np.eye(3), mats.shape),
+                               atol=1e-6)
+    np.testing.assert_allclose(mats[:, 2], np.broadcast_to([0.0, 0.0, 1.0], (400, 3)), atol=1e-7)
+    np.testing.assert_allclose(mats[:, :, 2], np.broadcast_to([0.0, 0.0, 1.0], (400, 3)), atol=1e-7)
+    det = np.linalg.det(mats)
+    np.testing.assert_allclose(np.abs(det), 1.0, atol=1e-6)
+    assert 150 < np.sum(det < 0) < 250  # mirrored about half of the time
+    yaw = np.arctan2(mats[:, 1, 0] * np.sign(det), mats[:, 1, 1])  # the rotation angle, mirror undone
+    assert np.histogram(yaw, bins=4, range=(-np.pi, np.pi))[0].min() > 60  # all headings
+    assert np.all(shifts[:, 2] == 0) and np.all(np.abs(shifts[:, :2]) <= 0.3)
 
 
 def test_a_few_train_steps_reduce_the_loss_on_a_tiny_fixed_batch(tiny_data):
