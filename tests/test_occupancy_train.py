@@ -72,8 +72,8 @@ def test_walk_views_are_single_legal_moves_of_the_agents_pose_grid():
         D.DataConfig(max_views=100, history=32)
 
 
-# one offline training configuration for the tests below: one compiled training step (the persistent
-# compilation cache serves `train`'s own jit of it); augmentation off, its transform is tested on its own
+# one offline training configuration for the tests below: one jitted training step (`train._train_step`,
+# which `train` itself calls); augmentation off, its transform is tested on its own
 TCFG = T.TrainConfig(steps=20, batch_examples=2, queries_per_example=256, lr=1e-2, warmup=1, augment=False,
                      checkpoint_every_s=0.0)
 
@@ -98,8 +98,7 @@ def test_augmentation_is_a_yaw_rotation_a_mirror_and_a_horizontal_shift():
 def test_a_few_train_steps_reduce_the_loss_on_a_tiny_fixed_batch(tiny_data):
     graphdef, params = init_model(TINY, seed=0)
     tcfg = TCFG
-    opt = T.make_optimizer(tcfg)
-    step = T.make_train_step(graphdef, TINY, tcfg, opt)
+    opt, step = T._train_step(graphdef, TINY, tcfg)
     data = {k: jnp.asarray(tiny_data[k]) for k in T._MODEL_KEYS}
 
     def full_loss(p):
