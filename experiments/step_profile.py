@@ -23,7 +23,8 @@ The CPU is split into host devices as the CLI splits it (`config.use_host_device
 ``--host-devices``), so an episode alone shares its renders and query chunks out over them
 (`explore.view_lanes`); the parts that do so (refresh, query, search) are timed the same way, on the
 episode's own mesh. The search is timed on what the step searches: the proxies and the surface Gaussians
-(`imagine.with_surface`), with the look-before-moving mask.
+(`imagine.with_surface`), with the look-before-moving mask and the seen surface as obstacles
+(`imagine.surface_obstacles`).
 
 It only uses functions whose interface is older than this script, so it can time an older checkout too
 (``PYTHONPATH=<checkout> python experiments/step_profile.py --label before``) and ``--table`` puts two runs
@@ -171,6 +172,10 @@ def run(args) -> dict:
                 block = E.blocking(agent, task)
                 block = jnp.concatenate([block, jnp.zeros(drawn.opacity.shape[0] - block.shape[0], bool)])
         kw = {"blocking": block} if block is not None else {}
+        if hasattr(imagine, "surface_obstacles"):  # every seen surface point as an obstacle (newer checkouts)
+            obstacles = imagine.surface_obstacles(st.rules, b_ref.map)
+            if obstacles is not None:
+                kw["obstacles"] = obstacles
         state = PlanState.create(config, drawn, agent.pose, n_beams=task.n_beams, horizon=task.horizon,
                                  refused=agent.refused, flown=agent.flown, **kw)
         search = on_mesh(make_plan_step(config))

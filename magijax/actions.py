@@ -19,9 +19,10 @@ Every space has the same interface (`ActionSpace`)::
 
 `legal_moves(space, state, g, safety_radius)` adds the collision test of the planner: a move is valid when
 it stays in the camera box and does not bring the camera within ``safety_radius`` of an imagined-occupied
-Gaussian (opacity > 0.5) anywhere along its straight segment (`segment_blocked`), or of a Gaussian marked
-``blocking`` (space no view has seen, with "look before moving": `config.ExploreConfig.look_first`). The true
-mesh is never consulted here.
+Gaussian (opacity > 0.5) anywhere along its straight segment (`segment_blocked`), of a Gaussian marked
+``blocking`` (space no view has seen, with "look before moving": `config.ExploreConfig.look_first`), or of an
+optional obstacle point (every surface point seen: `config.ExploreConfig.surface_obstacles`). The true mesh
+is never consulted here.
 """
 
 from __future__ import annotations
@@ -456,7 +457,7 @@ def empty_moves(capacity: int) -> np.ndarray:
 
 
 def legal_moves(space: ActionSpace, state, g, safety_radius, refused=None, flown=None,
-                blocking=None) -> tuple[Any, jax.Array]:
+                blocking=None, obstacles=None) -> tuple[Any, jax.Array]:
     """All successors of one pose and their validity for the planner.
 
     Args:
@@ -469,10 +470,12 @@ def legal_moves(space: ActionSpace, state, g, safety_radius, refused=None, flown
         imagined occupancy says (the agent has been along them, so it can always retrace its path).
       blocking: optional ``[N]`` bool, Gaussians that are obstacles whatever their opacity (e.g. the proxies no
         view has seen: the agent moves only through space it has looked at).
+      obstacles: optional ``[K, 3]`` further obstacle points, metres (rows with a NaN are empty), e.g. every
+        surface point the agent has seen (`imagine.surface_obstacles`).
 
     Returns: (successor states with leading ``[A]``, valid ``[A]`` bool): inside the camera box, not
-    blocked by an imagined-occupied (opacity > 0.5) or ``blocking`` Gaussian along the move
-    (`segment_blocked`) unless flown before, and not a known refused move.
+    blocked by an imagined-occupied (opacity > 0.5) or ``blocking`` Gaussian or an obstacle point along the
+    move (`segment_blocked`) unless flown before, and not a known refused move.
     """
     nxt, ok = space.successors(state)
     p0 = space.position(state)
@@ -481,6 +484,9 @@ def legal_moves(space: ActionSpace, state, g, safety_radius, refused=None, flown
     if blocking is not None:
         occupied = occupied | blocking
     blocked = moves_blocked(g.means, occupied, p0, p1, safety_radius)
+    if obstacles is not None:
+        obstacles = jnp.asarray(obstacles, jnp.float32)
+        blocked = blocked | moves_blocked(obstacles, jnp.all(jnp.isfinite(obstacles), -1), p0, p1, safety_radius)
     if flown is not None:
         blocked = blocked & ~known_move(p0, p1, jnp.asarray(flown, jnp.float32))
     if refused is not None:

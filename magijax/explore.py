@@ -394,7 +394,7 @@ def _setup(scene: Scene, cfg: ExploreConfig, policy: str, seed: int, start: int 
                                   unknown_from_model=cfg.unknown_from_model,
                                   fade_seen_through=cfg.fade_seen_through, mark_sensor_depth=cfg.mark_sensor_depth,
                                   keep_hidden=cfg.keep_hidden,
-                                  surface_gaussians=surface_gaussians(cfg))
+                                  surface_gaussians=surface_gaussians(cfg), surface_obstacles=cfg.surface_obstacles)
     statics = _Statics(kind=decision_kind(policy), cam=cam_plan, rules=rules,
                        max_beams=nb if planning else 1, max_horizon=nh if planning else 1, mode=cfg.mode)
     neighbours = proxy_neighbours(proxies) if policy == "frontier" else np.zeros((len(proxies), 1), np.int32)

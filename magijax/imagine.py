@@ -75,6 +75,9 @@ class ImagineConfig:
       surface_gaussians: M > 0: every render of `observe` and of the beam search also draws M Gaussians at
         points of the map's surface buffer (`with_surface`: opaque, novelty 0, the proxies' median radius),
         so what the sensor has seen occludes what lies behind it (0: none).
+      surface_obstacles: every point of the map's surface buffer is an obstacle to the search's moves
+        (`surface_obstacles`; the surface Gaussians are a strided subset of it, sparser than the safety
+        radius on large maps), so a move may not pass within the safety radius of any surface seen.
     """
 
     backend: OccupancyBackend | None = None
@@ -89,6 +92,7 @@ class ImagineConfig:
     mark_sensor_depth: bool = True
     keep_hidden: bool = False
     surface_gaussians: int = 0
+    surface_obstacles: bool = False
 
     def __post_init__(self):
         check_rules(self.fog, self.budget, self.online_lr, self.online_samples)
@@ -115,7 +119,7 @@ def check_rules(fog, budget, online_lr, online_samples) -> None:
 
 # The paper's own map and novelty rules (authors' code): what `ImagineConfig` turns off to match them.
 AUTHORS = dict(trust_carving=False, fog=0.0, unknown_from_model=True, fade_seen_through=False,
-               mark_sensor_depth=False, keep_hidden=False, surface_gaussians=0)
+               mark_sensor_depth=False, keep_hidden=False, surface_gaussians=0, surface_obstacles=False)
 
 
 @struct.dataclass
@@ -187,6 +191,16 @@ def with_surface(cfg: ImagineConfig, g: Gaussians, m: MapState) -> Gaussians:
                       opacity=jnp.where(used, 1.0, 0.0).astype(g.opacity.dtype),
                       novelty=jnp.zeros((k,), g.novelty.dtype))
     return jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), g, extra)
+
+
+def surface_obstacles(cfg: ImagineConfig, m: MapState) -> jax.Array | None:
+    """``[C, 3]`` the map's surface buffer as obstacle points of the search (`actions.legal_moves`), unused
+    slots NaN; None without ``cfg.surface_obstacles``."""
+    if not cfg.surface_obstacles:
+        return None
+    cap = m.points.shape[0]
+    used = jnp.arange(cap) < jnp.minimum(m.point_count, cap)
+    return jnp.where(used[:, None], m.points, jnp.nan)
 
 
 def refresh(cfg: ImagineConfig, g: Gaussians, belief: Belief, key) -> tuple[Gaussians, Belief]:

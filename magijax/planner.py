@@ -111,7 +111,8 @@ class Problem:
     Arrays: g (`Gaussians`, ``[N]``), cam, space, d_th / tolerance / safety_radius (float32 metres),
     first_ok ``[A]`` bool (moves allowed from the start pose), refused / flown ``[M, 2, 3]`` move memories
     (or None), blocking ``[N]`` bool (Gaussians that are obstacles whatever their opacity, or None),
-    n_beams / horizon (int32, run-time N_b / N_d). Static: max_beams (beam slots, >= 2),
+    obstacles ``[K, 3]`` further obstacle points (NaN rows empty, or None), n_beams / horizon (int32,
+    run-time N_b / N_d). Static: max_beams (beam slots, >= 2),
     n_out / t_out (the caller's static N_b / N_d maxima), per_batch (views per render-loop iteration),
     mode and render_options (the renderer's static settings), view_axis (a `jax.shard_map` axis the search
     runs replicated over, whose devices share out the renders: `map_compacted`; None: one device).
@@ -129,6 +130,7 @@ class Problem:
     n_beams: jax.Array
     horizon: jax.Array
     blocking: jax.Array = None
+    obstacles: jax.Array = None
     max_beams: int = struct.field(pytree_node=False, default=2)
     n_out: int = struct.field(pytree_node=False, default=1)
     t_out: int = struct.field(pytree_node=False, default=1)
@@ -238,7 +240,7 @@ def expand(p: Problem, beams: BeamState, t) -> tuple[Any, jax.Array]:
     their validity: a legal move (`actions.legal_moves`) from a live beam, and at step ``t = 0`` one the
     start pose allows (``p.first_ok``)."""
     nxt, ok = jax.vmap(lambda s: legal_moves(p.space, s, p.g, p.safety_radius, p.refused, p.flown,
-                                             p.blocking))(beams.pose)
+                                             p.blocking, p.obstacles))(beams.pose)
     valid = ok & (beams.value > -jnp.inf)[:, None]
     if p.first_ok is not None:  # moves from the start pose known to be impossible (e.g. refused before)
         valid = valid & ((t > 0) | p.first_ok[None, :])
@@ -458,7 +460,7 @@ def search(p: Problem, start, view_cache: bool = True) -> Plan:
 def problem(g, cam: Camera, space: ActionSpace, n_beams, horizon, d_th, tolerance, safety_radius, *,
             max_beams: int, max_horizon: int, mode: str | None = None, render_batch: int | None = None,
             render_options: tuple = (), first_ok=None, refused=None, flown=None, blocking=None,
-            view_axis: str | None = None) -> Problem:
+            obstacles=None, view_axis: str | None = None) -> Problem:
     """The `Problem` of one search (traceable; the keyword sizes and settings are static)."""
     # At least two beam slots and two scan steps inside (the extra ones stay dead / masked): a beam axis
     # of size 1 or a scan of length 1 lets XLA simplify (inline, hoist) around the render and fuse it
@@ -472,7 +474,8 @@ def problem(g, cam: Camera, space: ActionSpace, n_beams, horizon, d_th, toleranc
     return Problem(g=g, cam=cam, space=space, d_th=jnp.asarray(d_th, jnp.float32),
                    tolerance=jnp.asarray(tolerance, jnp.float32),
                    safety_radius=jnp.asarray(safety_radius, jnp.float32), first_ok=first_ok, refused=refused,
-                   flown=flown, blocking=blocking, n_beams=jnp.clip(jnp.asarray(n_beams, jnp.int32), 1, max_beams),
+                   flown=flown, blocking=blocking, obstacles=obstacles,
+                   n_beams=jnp.clip(jnp.asarray(n_beams, jnp.int32), 1, max_beams),
                    horizon=jnp.clip(jnp.asarray(horizon, jnp.int32), 0, max_horizon), max_beams=inner,
                    n_out=max_beams, t_out=max_horizon, per_batch=min(render_batch, inner * space.n_actions),
                    mode=mode or DEFAULT_MODE, render_options=render_options, view_axis=view_axis)
@@ -675,6 +678,8 @@ class PlanState:
         None: none.
       blocking: ``[N]`` bool, Gaussians that are obstacles to every move of the search whatever their opacity
         (`actions.legal_moves`; "look before moving": the proxies no view has seen). None: none.
+      obstacles: ``[K, 3]`` further obstacle points of every move of the search, metres, rows with a NaN empty
+        (`actions.legal_moves`; e.g. every surface point seen, `imagine.surface_obstacles`). None: none.
     """
 
     gaussians: Any
@@ -685,10 +690,11 @@ class PlanState:
     refused: jax.Array = None
     flown: jax.Array = None
     blocking: jax.Array = None
+    obstacles: jax.Array = None
 
     @classmethod
     def create(cls, config: PlannerConfig, gaussians, pose, n_beams=None, horizon=None, *, first_ok=None,
-               refused=None, flown=None, blocking=None) -> "PlanState":
+               refused=None, flown=None, blocking=None, obstacles=None) -> "PlanState":
         nb = config.max_beams if n_beams is None else n_beams
         nh = config.max_horizon if horizon is None else horizon
         for v, hi, what in ((nb, config.max_beams, "n_beams"), (nh, config.max_horizon, "horizon")):
@@ -706,8 +712,13 @@ class PlanState:
             if blocking.shape != gaussians.opacity.shape:
                 raise ValueError(f"blocking must have the Gaussians' shape {gaussians.opacity.shape}, got "
                                  f"{blocking.shape}")
+        if obstacles is not None:
+            obstacles = jnp.asarray(obstacles, jnp.float32)
+            if obstacles.ndim != 2 or obstacles.shape[1] != 3:
+                raise ValueError(f"obstacles must have shape [K, 3], got {obstacles.shape}")
         return cls(gaussians=gaussians, pose=pose, n_beams=jnp.asarray(nb, jnp.int32),
-                   horizon=jnp.asarray(nh, jnp.int32), first_ok=ok, refused=refused, flown=flown, blocking=blocking)
+                   horizon=jnp.asarray(nh, jnp.int32), first_ok=ok, refused=refused, flown=flown, blocking=blocking,
+                   obstacles=obstacles)
 
 
 def make_plan_step(config: PlannerConfig):
@@ -728,7 +739,7 @@ def make_plan_step(config: PlannerConfig):
                     max_horizon=config.max_horizon, mode=config.mode, render_batch=config.render_batch,
                     render_options=_options(config.render_options), first_ok=state.first_ok,
                     refused=state.refused, flown=state.flown, blocking=state.blocking,
-                    view_axis=config.view_axis)
+                    obstacles=state.obstacles, view_axis=config.view_axis)
         return search(p, state.pose, config.view_cache)
 
     return plan_step

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .actions import NO_ACTION, legal_moves
-from .imagine import Belief, ImagineConfig, refresh, with_surface
+from .imagine import Belief, ImagineConfig, refresh, surface_obstacles, with_surface
 from .occupancy.mapping import carving_evidence
 from .planner import PlannerConfig, PlanState
 from .planner import make_plan_step as make_search_step
@@ -41,7 +41,8 @@ def make_plan_step(config: PlannerConfig, imagine: ImagineConfig):
     """The planning step of the beam-search policies, one pure function for ``jax.jit``:
     ``plan_step(state: PlanState, belief: imagine.Belief, key) -> (state, belief, Plan)``: the imagined map
     is refreshed (`imagine.refresh`: online training step, occupancy query, opacities), then the beam search
-    runs on the new Gaussians (`planner.make_plan_step`). Returned state and belief carry the new Gaussians,
+    runs on the new Gaussians (`planner.make_plan_step`), with every seen surface point an obstacle under
+    ``imagine.surface_obstacles``. Returned state and belief carry the new Gaussians,
     parameters, optimizer state and loss."""
     search = make_search_step(config)
 
@@ -51,7 +52,12 @@ def make_plan_step(config: PlannerConfig, imagine: ImagineConfig):
         block = state.blocking
         if block is not None and block.shape[0] < drawn.opacity.shape[0]:  # the surface Gaussians: as they are
             block = jnp.concatenate([block, jnp.zeros(drawn.opacity.shape[0] - block.shape[0], bool)])
-        plan = search(state.replace(gaussians=drawn, blocking=block))
+        obstacles = surface_obstacles(imagine, belief.map)
+        if obstacles is None:
+            obstacles = state.obstacles
+        elif state.obstacles is not None:
+            obstacles = jnp.concatenate([state.obstacles, obstacles])
+        plan = search(state.replace(gaussians=drawn, blocking=block, obstacles=obstacles))
         return state.replace(gaussians=g), belief, plan
 
     return plan_step

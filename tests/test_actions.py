@@ -190,3 +190,41 @@ def test_wall_blocks_moves_through_it():
     p0 = np.asarray(SPACE.position(s))
     flown[0] = [p0, p0 + [4.0, 0, 0]]
     assert bool(legal_moves(SPACE, s, clear, 0.5, flown=flown, blocking=np.ones(len(wall), bool))[1][0])
+
+
+def test_obstacle_points_block_like_occupied_gaussians_by_float64_distances():
+    """Obstacle points (the seen surface, `imagine.surface_obstacles`) block every move that passes within
+    the radius of one of them ahead of the start, as a float64 segment distance says; NaN rows are empty;
+    a flown move stays valid through them."""
+    rng = np.random.default_rng(3)
+    s = SPACE.state((1, 1, 1, 2, 3))
+    p0 = np.asarray(SPACE.position(s), np.float64)
+    nxt, _ = SPACE.successors(s)
+    p1 = np.asarray(SPACE.position(nxt), np.float64)  # [A, 3]
+    pts = p0 + rng.uniform(-3.0, 3.0, (400, 3))
+    r = 0.5
+    none = _G(pts[:1], np.zeros(1))  # one transparent Gaussian: only the obstacles block
+    _, free = legal_moves(SPACE, s, none, r)
+    for k in (0, 5, 40, 400):
+        obs = np.full((450, 3), np.nan)
+        obs[:k] = pts[:k]
+        _, valid = legal_moves(SPACE, s, none, r, obstacles=obs)
+        want = np.asarray(free).copy()
+        for a in range(len(p1)):
+            d = p1[a] - p0
+            len2 = d @ d
+            if len2 == 0 or k == 0:
+                continue
+            t = np.clip((pts[:k] - p0) @ d / len2, 0.0, 1.0)
+            dist = np.linalg.norm(pts[:k] - (p0 + t[:, None] * d), axis=1)
+            if np.any((t > 0) & (dist < r)):
+                want[a] = False
+        np.testing.assert_array_equal(valid, want)
+    assert not np.all(want[np.asarray(free)])  # some legal move is blocked by the 400 points
+    # the same points as occupied Gaussians block the same moves
+    np.testing.assert_array_equal(legal_moves(SPACE, s, _G(pts, np.full(len(pts), 0.9)), r)[1], valid)
+    # a flown move is valid whatever the obstacles
+    a = int(np.flatnonzero(np.asarray(free) & ~np.asarray(valid))[0])
+    flown = empty_moves(2)
+    flown[0] = [p0, p1[a]]
+    assert bool(legal_moves(SPACE, s, none, r, flown=flown, obstacles=obs)[1][a])

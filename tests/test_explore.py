@@ -68,7 +68,9 @@ def test_looking_before_moving_keeps_every_move_clear_of_space_never_seen():
     """``look_first`` (on in indoor scenes by default): every move the agent tries passes farther than the
     safety radius from every proxy no view had seen when it decided (float64 distances to the segment), unless
     it had flown that move before; with ``look_first_seen = "evidence"`` (the default) also from every proxy with
-    no carving evidence; with ``frustum`` or ``never`` the same compiled program runs (run-time settings)."""
+    no carving evidence; with ``frustum`` or ``never`` the same compiled program runs (run-time settings). With
+    ``surface_obstacles`` (the default) every tried move also passes farther than the safety radius from every
+    surface point of the map's buffer."""
     spec = dict(scene="vizdoom_my_way_home", policy="magician", seed=4, start=1, occupancy="oracle", n_beams=2,
                 horizon=3)
 
@@ -81,19 +83,20 @@ def test_looking_before_moving_keeps_every_move_clear_of_space_never_seen():
             m = a.belief.map
             blocks = (np.asarray(m.seen_at) == 0) | (evidence & (np.asarray(m.n_free) == 0)
                                                      & (np.asarray(m.n_surface) == 0))
-            log.append((bool(a.moving), np.asarray(a.move, np.float64), blocks, np.asarray(a.gaussians.means, np.float64),
-                        float(jax.device_get(tasks.safety)[0])))
+            surface = np.asarray(m.points, np.float64)[:min(int(m.point_count), m.points.shape[0])]
+            means = np.concatenate([np.asarray(a.gaussians.means, np.float64)[blocks], surface])
+            log.append((bool(a.moving), np.asarray(a.move, np.float64), means, float(jax.device_get(tasks.safety)[0])))
 
         ep = explore_batch([rule_spec], 8, "tiny", probe=probe)[0]
         flown, tried = [], 0
-        for t, (moving, (p0, p1), blocks, means, safety) in enumerate(log[:-1]):
+        for t, (moving, (p0, p1), means, safety) in enumerate(log[:-1]):
             if not moving or np.all(p0 == p1) or any(np.allclose(m, (p0, p1)) or np.allclose(m, (p1, p0))
                                                      for m in flown):
                 continue
             tried += 1
             d = p1 - p0
-            u = np.clip((means[blocks] - p0) @ d / (d @ d), 0.0, 1.0)
-            gap = np.linalg.norm(means[blocks] - (p0 + u[:, None] * d), axis=1)
+            u = np.clip((means - p0) @ d / (d @ d), 0.0, 1.0)
+            gap = np.linalg.norm(means - (p0 + u[:, None] * d), axis=1)
             assert np.all(gap[u > 0] >= safety * (1 - 1e-5)), t
             if not ep.refused[t]:
                 flown.append((p0, p1))
@@ -102,6 +105,7 @@ def test_looking_before_moving_keeps_every_move_clear_of_space_never_seen():
     ev, tried_ev = clear_of(spec, True)
     traces = {k: f._cache_size() for k, f in compiled_programs().items()}
     assert tried_ev > 0 and ev.config["look_first"] == "indoor" and ev.config["look_first_seen"] == "evidence"
+    assert ev.config["surface_obstacles"]
     ep, tried = clear_of(dict(spec, look_first_seen="frustum"), False)
     assert tried > 0 and ep.config["look_first_seen"] == "frustum"
     never = explore_batch([dict(spec, look_first="never")], 8, "tiny")[0]
