@@ -172,7 +172,7 @@ def run(args) -> dict:
                 block = E.blocking(agent, task)
                 block = jnp.concatenate([block, jnp.zeros(drawn.opacity.shape[0] - block.shape[0], bool)])
         kw = {"blocking": block} if block is not None else {}
-        if hasattr(imagine, "surface_obstacles"):  # every seen surface point as an obstacle (newer checkouts)
+        if hasattr(imagine, "surface_obstacles"):  # the surface buffer as obstacles (newer checkouts)
             obstacles = imagine.surface_obstacles(st.rules, b_ref.map)
             if obstacles is not None:
                 kw["obstacles"] = obstacles

@@ -21,7 +21,7 @@ Every space has the same interface (`ActionSpace`)::
 it stays in the camera box and does not bring the camera within ``safety_radius`` of an imagined-occupied
 Gaussian (opacity > 0.5) anywhere along its straight segment (`segment_blocked`), of a Gaussian marked
 ``blocking`` (space no view has seen, with "look before moving": `config.ExploreConfig.look_first`), or of an
-optional obstacle point (every surface point seen: `config.ExploreConfig.surface_obstacles`). The true mesh
+optional obstacle point (the map's surface buffer: `config.ExploreConfig.surface_obstacles`). The true mesh
 is never consulted here.
 """
 
@@ -471,7 +471,7 @@ def legal_moves(space: ActionSpace, state, g, safety_radius, refused=None, flown
       blocking: optional ``[N]`` bool, Gaussians that are obstacles whatever their opacity (e.g. the proxies no
         view has seen: the agent moves only through space it has looked at).
       obstacles: optional ``[K, 3]`` further obstacle points, metres (rows with a NaN are empty), e.g. every
-        surface point the agent has seen (`imagine.surface_obstacles`).
+        point of the map's surface buffer (`imagine.surface_obstacles`).
 
     Returns: (successor states with leading ``[A]``, valid ``[A]`` bool): inside the camera box, not
     blocked by an imagined-occupied (opacity > 0.5) or ``blocking`` Gaussian or an obstacle point along the

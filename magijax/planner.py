@@ -679,7 +679,7 @@ class PlanState:
       blocking: ``[N]`` bool, Gaussians that are obstacles to every move of the search whatever their opacity
         (`actions.legal_moves`; "look before moving": the proxies no view has seen). None: none.
       obstacles: ``[K, 3]`` further obstacle points of every move of the search, metres, rows with a NaN empty
-        (`actions.legal_moves`; e.g. every surface point seen, `imagine.surface_obstacles`). None: none.
+        (`actions.legal_moves`; e.g. the map's surface buffer, `imagine.surface_obstacles`). None: none.
     """
 
     gaussians: Any

@@ -41,8 +41,8 @@ def make_plan_step(config: PlannerConfig, imagine: ImagineConfig):
     """The planning step of the beam-search policies, one pure function for ``jax.jit``:
     ``plan_step(state: PlanState, belief: imagine.Belief, key) -> (state, belief, Plan)``: the imagined map
     is refreshed (`imagine.refresh`: online training step, occupancy query, opacities), then the beam search
-    runs on the new Gaussians (`planner.make_plan_step`), with every seen surface point an obstacle under
-    ``imagine.surface_obstacles``. Returned state and belief carry the new Gaussians,
+    runs on the new Gaussians (`planner.make_plan_step`), with every point of the map's surface buffer an
+    obstacle under ``imagine.surface_obstacles``. Returned state and belief carry the new Gaussians,
     parameters, optimizer state and loss."""
     search = make_search_step(config)
 

@@ -35,7 +35,8 @@ def compact(record: dict, **labels) -> dict:
     row["config"] = {k: cfg.get(k) for k in ("n_beams", "horizon", "replan_every", "n_proxies", "occupancy_budget",
                                              "occupancy", "fog", "trust_carving", "fade_seen_through",
                                              "mark_sensor_depth", "keep_hidden", "surface_share", "agent",
-                                             "wheel_forward", "look_first", "look_first_seen", "unknown_from_model")}
+                                             "wheel_forward", "look_first", "look_first_seen", "unknown_from_model",
+                                             "surface_obstacles")}
     row["checkpoint"] = (record.get("checkpoint") or {}).get("weights_sha256")  # the learned model's weights
     row.update(labels)
     return row

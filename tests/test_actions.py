@@ -228,3 +228,13 @@ def test_obstacle_points_block_like_occupied_gaussians_by_float64_distances():
     flown = empty_moves(2)
     flown[0] = [p0, p1[a]]
     assert bool(legal_moves(SPACE, s, none, r, flown=flown, obstacles=obs)[1][a])
+    # a move the simulator refused stays invalid with obstacles too, and only that move changes
+    few = np.full((8, 3), np.nan)
+    few[:5] = pts[:5]
+    valid_few = np.asarray(legal_moves(SPACE, s, none, r, obstacles=few)[1])
+    b = int(np.flatnonzero(valid_few & np.any(p1 != p0, axis=1))[0])  # a translation the five points allow
+    refused = empty_moves(2)
+    refused[0] = [p1[b], p0]  # remembered the other way round
+    want = valid_few.copy()
+    want[b] = False
+    np.testing.assert_array_equal(legal_moves(SPACE, s, none, r, refused=refused, obstacles=few)[1], want)
