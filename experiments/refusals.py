@@ -6,8 +6,11 @@
 Runs one episode (`explore_batch`, the benchmark's seed = start) with a probe that keeps, after every decision,
 the agent's map (surface buffer, ``seen_at``, carving counts) and its proposed move. For every refused move:
 the distance along it to the true mesh (the first hit), the distance from that hit point to the nearest point
-of the map's surface buffer (the wall was seen if this is small), the share of the 8 proxies nearest the hit
-point that some view had inside its frustum, the largest opacity among them, and the move's vertical part.
+of the map's surface buffer (the wall was seen if this is small), the move's distance to the surface buffer as
+the search tests it (`actions.segment_blocked`: the points whose closest point on the move lies ahead of the
+start, and apart the points whose closest point is the start itself, which never block), the share of the 8
+proxies nearest the hit point that some view had inside its frustum, the largest opacity among them, and the
+move's vertical part.
 Prints one row per refusal and writes them with the episode's coverage to ``--out`` (JSON). ``--inspect
 25,40`` also prints, at those steps, each move's state: illegal (the camera box), blocked by an
 imagined-occupied proxy, blocked by a proxy not looked at (`explore.blocking`: with ``look_first`` on, never
@@ -122,15 +125,23 @@ def main():
         hit = p0 + d / length * min(float(dist[0]), length)
         to_surface = float(cKDTree(L["surface"]).query(hit)[0]) if len(L["surface"]) else float("inf")
         _, near = cKDTree(L["means"]).query(hit, k=8)
+        # the search's test on the seen surface: the closest point ahead of the start (t > 0) blocks within the
+        # safety radius; one whose closest point on the move is the start itself (t = 0) never does
+        gap, t_seg = segment_distance(L["surface"].astype(np.float64), p0, p1)
+        ahead = float(gap[t_seg > 0].min()) if np.any(t_seg > 0) else float("inf")
+        at_start = float(gap[t_seg == 0].min()) if np.any(t_seg == 0) else float("inf")
         rows.append(dict(t=int(t), length=length, hit=float(dist[0]), hit_to_seen_surface=to_surface,
+                         move_to_seen_surface_ahead=ahead, move_to_seen_surface_at_start=at_start,
                          near_proxies_seen=float(L["seen"][near].mean()),
                          near_max_opacity=float(L["opacity"][near].max()), dz=float(d[2])))
     print(f"{args.scene} start {args.start} {args.policy}: {ep.refusals} refusals, final coverage "
           f"{ep.final_coverage:.3f}, AUC {ep.auc:.3f}")
-    print("| step | move (m) | hit at (m) | hit to seen surface (m) | near proxies seen | max opacity | dz (m) |")
-    print("|---|---|---|---|---|---|---|")
+    print("| step | move (m) | hit at (m) | hit to seen surface (m) | move to seen surface, ahead / at start (m) | "
+          "near proxies seen | max opacity | dz (m) |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['t']} | {r['length']:.2f} | {r['hit']:.2f} | {r['hit_to_seen_surface']:.2f} | "
+              f"{r['move_to_seen_surface_ahead']:.2f} / {r['move_to_seen_surface_at_start']:.2f} | "
               f"{r['near_proxies_seen']:.2f} | {r['near_max_opacity']:.2f} | {r['dz']:+.2f} |")
     if args.out:
         Path(args.out).write_text(json.dumps(dict(scene=args.scene, start=args.start, policy=args.policy,
