@@ -198,9 +198,7 @@ def surface_obstacles(cfg: ImagineConfig, m: MapState) -> jax.Array | None:
     slots NaN; None without ``cfg.surface_obstacles``."""
     if not cfg.surface_obstacles:
         return None
-    cap = m.points.shape[0]
-    used = jnp.arange(cap) < jnp.minimum(m.point_count, cap)
-    return jnp.where(used[:, None], m.points, jnp.nan)
+    return jnp.where(m.valid[:, None], m.points, jnp.nan)
 
 
 def refresh(cfg: ImagineConfig, g: Gaussians, belief: Belief, key) -> tuple[Gaussians, Belief]:
