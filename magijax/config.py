@@ -102,7 +102,8 @@ class ExploreConfig:
     surface_share: float = _f(0.25, "share of the surface buffer drawn as opaque Gaussians in every render "
                                    "(authors: 0)")
     surface_obstacles: bool = _f(True, "every point of the surface buffer (a reservoir sample of the surface seen) is "
-                                 "an obstacle to the search's moves, not only the drawn surface Gaussians (authors: off)")
+                                 "an obstacle to every policy's moves, not only the drawn surface Gaussians "
+                                 "(authors: off)")
 
     def __post_init__(self):
         hints = typing.get_type_hints(ExploreConfig)

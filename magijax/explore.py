@@ -269,15 +269,16 @@ def _decide(st: _Statics, agent: Agent, task: Task):
     k_occ, k_act = jax.random.split(k_act)
     g, belief = imagine.refresh(st.rules, agent.gaussians, agent.belief, k_occ)
     agent = agent.replace(gaussians=g, belief=belief)
+    obstacles = imagine.surface_obstacles(st.rules, belief.map)  # the collision test of the search
     if st.kind == "random":
         a = random_action(task.space, agent.pose, g, task.safety, k_act, refused=agent.refused, flown=agent.flown,
-                          blocking=blocking(agent, task))
+                          blocking=blocking(agent, task), obstacles=obstacles)
     else:
         m = belief.map
         a, target, abandoned = frontier_action(task.space, agent.pose, g, task.safety, g.means, m.n_free,
                                                m.n_surface, task.neighbours, agent.target, agent.abandoned,
                                                k_act, refused=agent.refused, flown=agent.flown,
-                                               blocking=blocking(agent, task))
+                                               blocking=blocking(agent, task), obstacles=obstacles)
         agent = agent.replace(target=target, abandoned=abandoned)
     return agent, a, jnp.float32(0.0)
 

@@ -75,7 +75,8 @@ class ImagineConfig:
       surface_gaussians: M > 0: every render of `observe` and of the beam search also draws M Gaussians at
         points of the map's surface buffer (`with_surface`: opaque, novelty 0, the proxies' median radius),
         so what the sensor has seen occludes what lies behind it (0: none).
-      surface_obstacles: every point of the map's surface buffer is an obstacle to the search's moves
+      surface_obstacles: every point of the map's surface buffer is an obstacle to the moves of the search
+        and of the random and frontier policies
         (`surface_obstacles`; the surface Gaussians are a strided subset of it, sparser than the safety
         radius on large maps), so a move may not pass within the safety radius of any surface seen.
     """

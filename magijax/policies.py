@@ -8,7 +8,9 @@ metrics of `explore`, so they compare fairly; only the choice of the next move d
   observed-free proxies with a never-observed neighbour; head for the nearest one, and turn to face it once
   moving brings it no closer.
 
-Every policy first refreshes the imagined map (`imagine.refresh`), so all see the same map. The beam-search
+Every policy first refreshes the imagined map (`imagine.refresh`), so all see the same map, and all test
+their moves against the same obstacles (`actions.legal_moves`: imagined-occupied Gaussians, with
+``look_first`` the proxies no view has seen, with ``surface_obstacles`` the map's surface buffer). The beam-search
 policies' planning step (`make_plan_step`: refresh, then `planner` search) and `random_action` /
 `frontier_action` are pure JAX and run inside the episode's compiled programs.
 """
@@ -64,12 +66,13 @@ def make_plan_step(config: PlannerConfig, imagine: ImagineConfig):
 
 
 def random_action(space, pose, g, safety_radius, key, allowed=None, refused=None, flown=None,
-                  blocking=None) -> jax.Array:
+                  blocking=None, obstacles=None) -> jax.Array:
     """A uniformly drawn valid action (int32), or ``NO_ACTION`` when no move is valid.
     ``allowed: [A]`` bool further restricts the moves (e.g. not those refused at this pose); ``refused:
     [M, 2, 3]`` moves the simulator refused before, ``flown: [M, 2, 3]`` moves the agent has flown,
-    ``blocking: [N]`` Gaussians that are obstacles whatever their opacity (`legal_moves`)."""
-    _, ok = legal_moves(space, pose, g, safety_radius, refused, flown, blocking)
+    ``blocking: [N]`` Gaussians that are obstacles whatever their opacity, ``obstacles: [K, 3]`` further
+    obstacle points, NaN rows empty (the map's surface buffer, `imagine.surface_obstacles`; `legal_moves`)."""
+    _, ok = legal_moves(space, pose, g, safety_radius, refused, flown, blocking, obstacles)
     ok = ok if allowed is None else ok & allowed
     score = jnp.where(ok, jax.random.uniform(key, ok.shape), -1.0)
     return jnp.where(jnp.any(ok), jnp.argmax(score), NO_ACTION).astype(jnp.int32)
@@ -99,7 +102,7 @@ def frontier_mask(n_free, n_surface, neighbours) -> jax.Array:
 
 def frontier_action(space, pose, g, safety_radius, proxies, n_free, n_surface, neighbours, target, abandoned,
                     fallback_key, allowed=None, refused=None, flown=None,
-                    blocking=None) -> tuple[jax.Array, jax.Array, jax.Array]:
+                    blocking=None, obstacles=None) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Next move towards a frontier proxy: (action int32 or ``NO_ACTION``, target index, abandoned ``[N]``).
 
     Each move maximises ``score(p') = -|p' - target| + w * cell * cos(view', target - p')`` over the valid
@@ -107,9 +110,9 @@ def frontier_action(space, pose, g, safety_radius, proxies, n_free, n_surface, n
     while it is a frontier and some move still scores better than the current pose; a target it can no longer
     improve on is abandoned (``abandoned``, never chosen again) and the nearest other frontier proxy at least
     one cell away becomes the target. With no frontier left, a random valid move. ``allowed``, ``refused``,
-    ``flown`` and ``blocking`` as in `random_action`.
+    ``flown``, ``blocking`` and ``obstacles`` as in `random_action`.
     """
-    nxt, ok = legal_moves(space, pose, g, safety_radius, refused, flown, blocking)
+    nxt, ok = legal_moves(space, pose, g, safety_radius, refused, flown, blocking, obstacles)
     ok = ok if allowed is None else ok & allowed
     here = space.position(pose)
     cell = jnp.min(getattr(space, "cell_size", jnp.ones(3)))
@@ -135,5 +138,5 @@ def frontier_action(space, pose, g, safety_radius, proxies, n_free, n_surface, n
     t_new = jnp.where((t_old >= 0) & ~stuck, t_old, nearest(front & ~abandoned))
     s = jnp.where(ok, scores(t_new)[1:], -jnp.inf)
     act = jnp.where(jnp.any(ok), jnp.argmax(s), NO_ACTION).astype(jnp.int32)
-    rand = random_action(space, pose, g, safety_radius, fallback_key, allowed, refused, flown, blocking)
+    rand = random_action(space, pose, g, safety_radius, fallback_key, allowed, refused, flown, blocking, obstacles)
     return jnp.where(t_new >= 0, act, rand), t_new, abandoned

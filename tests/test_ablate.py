@@ -159,9 +159,30 @@ def test_wheeled_episode_moves_as_its_action_space():
     """``agent="wheeled"``: a level camera 1.25 m above the floor below the start (vizdoom's floor: z = 0);
     every executed move is a forward step of ``wheel_forward`` along the heading, a turn of +10 deg (left,
     action 1) or -10 deg (right, action 2) in place, or a refusal (no motion); the episode has both kinds.
-    Indoors it records Comp.(%) / Comp.(cm) of its reconstruction (recomputed here from its points)."""
-    ep = explore("vizdoom_my_way_home", "random", steps=8, seed=0, preset="tiny", occupancy="oracle",
-                 agent="wheeled", wheel_forward=0.5)
+    Indoors it records Comp.(%) / Comp.(cm) of its reconstruction (recomputed here from its points). With
+    ``surface_obstacles`` (the default) the random policy's every forward step passes farther than the
+    safety radius from every point of the map's surface buffer when it decided (float64 segment distances)."""
+    log = []
+
+    def probe(t, setups, agents, tasks):
+        a = jax.device_get(jax.tree_util.tree_map(lambda x: x[0], agents))
+        m = a.belief.map
+        surface = np.asarray(m.points, np.float64)[:min(int(m.point_count), m.points.shape[0])]
+        log.append((bool(a.moving), np.asarray(a.move, np.float64), surface, float(jax.device_get(tasks.safety)[0])))
+
+    ep = explore_batch([dict(scene="vizdoom_my_way_home", policy="random", seed=0, occupancy="oracle",
+                             agent="wheeled", wheel_forward=0.5)], 12, "tiny", probe=probe)[0]
+    assert ep.config["surface_obstacles"]
+    tried = 0
+    for t, (moving, (p0, p1), surface, safety) in enumerate(log[:-1]):
+        if not moving or np.all(p0 == p1) or len(surface) == 0:
+            continue
+        tried += 1
+        d = p1 - p0
+        u = np.clip((surface - p0) @ d / (d @ d), 0.0, 1.0)
+        gap = np.linalg.norm(surface - (p0 + u[:, None] * d), axis=1)
+        assert np.all(gap[u > 0] >= safety * (1 - 1e-5)), t
+    assert tried > 0
     c2w = np.asarray(ep.c2w, np.float64)
     np.testing.assert_allclose(c2w[:, 2, 2], 0.0, atol=1e-6)  # level: the view axis is horizontal
     np.testing.assert_allclose(c2w[:, 2, 3], 1.25, atol=1e-6)

@@ -137,7 +137,8 @@ def test_blocking_is_never_seen_or_without_carving_evidence_by_the_rule():
 
 def test_random_and_frontier_treat_blocking_proxies_as_obstacles():
     """`random_action` / `frontier_action` with ``blocking``: a transparent wall of blocking proxies across +x
-    makes +x invalid for both, exactly like the same wall made opaque."""
+    makes +x invalid for both, exactly like the same wall made opaque; so does the same wall given as
+    obstacle points (``obstacles``, the surface buffer of ``surface_obstacles``), NaN rows left empty."""
     space = drone_grid([-8.0, -8.0, 0.0], [8.0, 8.0, 4.0], shape=(4, 4, 2))
     yz = np.stack(np.meshgrid(np.arange(-8, 8.01, 0.5), np.arange(0, 4.01, 0.5), indexing="ij"), -1).reshape(-1, 2)
     wall = np.concatenate([np.zeros((len(yz), 1)), yz], 1).astype(np.float32)
@@ -146,17 +147,22 @@ def test_random_and_frontier_treat_blocking_proxies_as_obstacles():
     block = np.ones(len(wall), bool)
     only_x = np.zeros(10, bool)
     only_x[0] = True  # of the moves, only +x is allowed by `allowed`
+    obs = np.concatenate([wall, np.full((7, 3), np.nan, np.float32)])  # the wall as obstacle points
+    empty = np.full((7, 3), np.nan, np.float32)
     for k in range(5):
         key = jax.random.PRNGKey(k)
         assert int(random_action(space, pose, clear, 0.5, key, allowed=only_x)) == 0
         assert int(random_action(space, pose, clear, 0.5, key, allowed=only_x, blocking=block)) == -1
+        assert int(random_action(space, pose, clear, 0.5, key, allowed=only_x, obstacles=obs)) == -1
+        assert int(random_action(space, pose, clear, 0.5, key, allowed=only_x, obstacles=empty)) == 0
     n = len(wall)
     free = np.zeros(n, np.int32)
     args = (space, pose, clear, 0.5, jnp.asarray(wall), jnp.asarray(free), jnp.asarray(free),
             jnp.zeros((n, 1), jnp.int32), jnp.int32(-1), jnp.zeros(n, bool), jax.random.PRNGKey(0))
     a, _, _ = frontier_action(*args, allowed=only_x)
     b, _, _ = frontier_action(*args, allowed=only_x, blocking=block)
-    assert int(a) == 0 and int(b) == -1
+    c, _, _ = frontier_action(*args, allowed=only_x, obstacles=obs)
+    assert int(a) == 0 and int(b) == -1 and int(c) == -1
 
 
 def test_cli_episode_outputs_and_coverage_from_reconstruction(tmp_path):
