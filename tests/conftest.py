@@ -37,6 +37,24 @@ def square_mesh(half: float = 50.0, z: float = 0.0) -> trimesh.Trimesh:
     return trimesh.Trimesh(v, np.array([[0, 1, 2], [0, 2, 3]]), process=False)
 
 
+def moves_clear_of(log, skip=None):
+    """Float64 reference of the planner's collision test for a logged episode: ``log`` holds, per step,
+    (moving, move ``[2, 3]`` (start, end), obstacle points ``[P, 3]``, safety radius). Asserts that every
+    translation passes at least the safety radius from every point it approaches (the segment's closest point
+    is not its start, `actions.segment_blocked`); returns the steps of the translations tested. A step whose
+    move is in ``skip`` (a callable of (t, p0, p1)) is not tested."""
+    tested = []
+    for t, (moving, (p0, p1), points, safety) in enumerate(log):
+        if not moving or np.all(p0 == p1) or len(points) == 0 or (skip is not None and skip(t, p0, p1)):
+            continue
+        d = p1 - p0
+        u = np.clip((points - p0) @ d / (d @ d), 0.0, 1.0)
+        gap = np.linalg.norm(points - (p0 + u[:, None] * d), axis=1)
+        assert np.all(gap[u > 0] >= safety * (1 - 1e-5)), t
+        tested.append(t)
+    return tested
+
+
 def experiment_script(name: str):
     """The module of ``experiments/<name>.py`` (the scripts are not a package)."""
     import importlib.util

@@ -12,7 +12,7 @@ import numpy as np
 
 import pytest
 
-from conftest import experiment_script
+from conftest import experiment_script, moves_clear_of
 from magijax import explore, explore_batch
 from magijax.explore import compiled_programs
 from magijax.gaussians import OCCUPIED
@@ -173,16 +173,7 @@ def test_wheeled_episode_moves_as_its_action_space():
     ep = explore_batch([dict(scene="vizdoom_my_way_home", policy="random", seed=0, occupancy="oracle",
                              agent="wheeled", wheel_forward=0.5)], 12, "tiny", probe=probe)[0]
     assert ep.config["surface_obstacles"]
-    tried = 0
-    for t, (moving, (p0, p1), surface, safety) in enumerate(log[:-1]):
-        if not moving or np.all(p0 == p1) or len(surface) == 0:
-            continue
-        tried += 1
-        d = p1 - p0
-        u = np.clip((surface - p0) @ d / (d @ d), 0.0, 1.0)
-        gap = np.linalg.norm(surface - (p0 + u[:, None] * d), axis=1)
-        assert np.all(gap[u > 0] >= safety * (1 - 1e-5)), t
-    assert tried > 0
+    assert moves_clear_of(log[:-1])
     c2w = np.asarray(ep.c2w, np.float64)
     np.testing.assert_allclose(c2w[:, 2, 2], 0.0, atol=1e-6)  # level: the view axis is horizontal
     np.testing.assert_allclose(c2w[:, 2, 3], 1.25, atol=1e-6)

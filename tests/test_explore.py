@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from conftest import write_mesh
+from conftest import moves_clear_of, write_mesh
 from magijax.actions import drone_grid
 from magijax.cli import main
 from magijax.config import resolve
@@ -88,19 +88,16 @@ def test_looking_before_moving_keeps_every_move_clear_of_space_never_seen():
             log.append((bool(a.moving), np.asarray(a.move, np.float64), means, float(jax.device_get(tasks.safety)[0])))
 
         ep = explore_batch([rule_spec], 8, "tiny", probe=probe)[0]
-        flown, tried = [], 0
-        for t, (moving, (p0, p1), means, safety) in enumerate(log[:-1]):
-            if not moving or np.all(p0 == p1) or any(np.allclose(m, (p0, p1)) or np.allclose(m, (p1, p0))
-                                                     for m in flown):
-                continue
-            tried += 1
-            d = p1 - p0
-            u = np.clip((means - p0) @ d / (d @ d), 0.0, 1.0)
-            gap = np.linalg.norm(means - (p0 + u[:, None] * d), axis=1)
-            assert np.all(gap[u > 0] >= safety * (1 - 1e-5)), t
+        flown = []
+
+        def flown_before(t, p0, p1):  # a move flown before is valid whatever lies beside it
+            if any(np.allclose(m, (p0, p1)) or np.allclose(m, (p1, p0)) for m in flown):
+                return True
             if not ep.refused[t]:
                 flown.append((p0, p1))
-        return ep, tried
+            return False
+
+        return ep, len(moves_clear_of(log[:-1], flown_before))
 
     ev, tried_ev = clear_of(spec, True)
     traces = {k: f._cache_size() for k, f in compiled_programs().items()}
