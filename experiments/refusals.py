@@ -20,6 +20,13 @@ also avoids the surface Gaussians and the refused moves, and may take flown ones
 imagined-occupied proxy blocks, it prints the move's true clearance (its distance to the mesh) and the three
 nearest blocking proxies (`actions.segment_blocked`'s rule: closer than the safety radius, ahead of the
 start): distance to the move, opacity, carving counts and true occupancy. ``--out`` keeps these lines too.
+
+    python experiments/refusals.py --episodes runs/<grid>/episodes --out F.json   # the moves of finished episodes
+
+``--episodes DIR[,DIR]`` runs nothing: it reads the episode files of benchmark grids (`magijax.grid`, drone
+episodes only) and counts every translation by its direction against the camera's view at its start
+(forward: cosine > 0.5, back: < -0.5, side: between, vertical: the z moves, which the view's +-60 deg pitch
+never looks along), per policy, with the refused ones among them.
 """
 
 from __future__ import annotations
@@ -32,7 +39,7 @@ import jax
 import numpy as np
 from scipy.spatial import cKDTree
 
-from magijax.actions import DRONE_ACTIONS, WHEELED_ACTIONS, moves_blocked
+from magijax.actions import DRONE_ACTIONS, DRONE_DELTAS, WHEELED_ACTIONS, moves_blocked
 from magijax.config import add_arguments, overrides_from
 from magijax.explore import blocking, explore_batch
 from magijax.gaussians import OCCUPIED
@@ -50,8 +57,47 @@ def segment_distance(points, a, b) -> tuple[np.ndarray, np.ndarray]:
     return np.linalg.norm(points - (a + t[:, None] * d), axis=1), t
 
 
+MOVE_KINDS = ("forward", "side", "back", "vertical")
+
+
+def move_kind(action: int, c2w) -> str | None:
+    """The direction class of a drone action from the pose ``c2w [4, 4]`` (OpenCV: column 2 is the view
+    direction), None for a rotation."""
+    if not 0 <= action < 6:
+        return None
+    if action >= 4:
+        return "vertical"
+    c = float(DRONE_DELTAS[action][:3] @ np.asarray(c2w, np.float64)[:3, 2])
+    return "forward" if c > 0.5 else "back" if c < -0.5 else "side"
+
+
+def directions(folders) -> dict:
+    """Per policy: episodes, translations and refused translations by `move_kind`, and each refusal's
+    (scene, start, step, kind), from the episode files under ``folders``."""
+    out: dict = {}
+    files = sorted(f for d in folders for f in Path(d).rglob("*.json"))
+    for f in files:
+        ep = json.loads(f.read_text())
+        if ep.get("config", {}).get("agent", "drone") != "drone":
+            continue
+        r = out.setdefault(ep["policy"], {"episodes": 0, "moves": dict.fromkeys(MOVE_KINDS, 0),
+                                          "refused": dict.fromkeys(MOVE_KINDS, 0), "refusals": []})
+        r["episodes"] += 1
+        for t, a in enumerate(ep["actions"]):
+            kind = move_kind(int(a), ep["c2w"][t])
+            if kind is None:
+                continue
+            r["moves"][kind] += 1
+            if ep["refused"][t]:
+                r["refused"][kind] += 1
+                r["refusals"].append([ep["scene"], ep["start"], t, kind])
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--episodes", default="", help="comma-separated grid episode folders: count the moves "
+                                                    "of finished episodes by direction (runs nothing)")
     ap.add_argument("--scene", default="openarena_oa_dm4")
     ap.add_argument("--start", type=int, default=1)
     ap.add_argument("--policy", default="magician")
@@ -60,6 +106,18 @@ def main():
     ap.add_argument("--inspect", default="", help="comma-separated steps at which to print every move's state")
     add_arguments(ap)
     args = ap.parse_args()
+    if args.episodes:
+        res = directions([d for d in args.episodes.split(",") if d])
+        print("| policy | episodes | translations | " + " | ".join(f"{k}: moves / refused" for k in MOVE_KINDS)
+              + " |")
+        print("|---|---|---|" + "---|" * len(MOVE_KINDS))
+        for pol, r in res.items():
+            print(f"| {pol} | {r['episodes']} | {sum(r['moves'].values())} | "
+                  + " | ".join(f"{r['moves'][k]} / {r['refused'][k]}" for k in MOVE_KINDS) + " |")
+        if args.out:
+            Path(args.out).write_text(json.dumps(dict(episodes=args.episodes.split(","), policies=res), indent=1)
+                                      + "\n")
+        return
     fields = overrides_from(args)
     inspect = {int(x) for x in args.inspect.split(",") if x}
     scene = load_scene(args.scene)
