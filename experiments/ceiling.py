@@ -72,12 +72,12 @@ def all_poses(scene) -> tuple[np.ndarray, int, int]:
 
 
 def safety_radius(scene, seed: int = 0) -> float:
-    """The planner's safety radius of an episode with ``seed`` at the cpu preset: `ExploreConfig.safety_radii`
-    median proxy radii (the rule of `explore`)."""
+    """The planner's safety radius of an episode with ``seed`` at the cpu preset (`explore.safety_radius`)."""
+    from magijax.explore import safety_radius as radius_rule
     from magijax.gaussians import median_proxy_radius
 
     cfg = PRESETS["cpu"]
-    return float(cfg.safety_radii * median_proxy_radius(scene.scene_box[0], scene.scene_box[1], cfg.n_proxies, seed))
+    return radius_rule(cfg, scene, median_proxy_radius(scene.scene_box[0], scene.scene_box[1], cfg.n_proxies, seed))
 
 
 def reachable_cells(scene, start: int, clearance: float = 0.0) -> np.ndarray:

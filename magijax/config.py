@@ -75,6 +75,9 @@ class ExploreConfig:
     horizon: int = _f(10, "look-ahead moves N_d (greedy: 1)", "--nd")
     replan_every: int = _f(1, "moves executed between replans N_f, <= N_d (greedy: 1)", "--nf")
     safety_radii: float = _f(2.0, "planner collision radius, median proxy radii")
+    safety_floor: bool = _f(False, "the collision radius is at least the body margin the simulator keeps (half the "
+                            "ground clearance) plus the occupancy labels' shell (1.5 % of S): an occupied proxy has "
+                            "surface anywhere within the shell of it")
     look_first: str = _f("indoor", "look before moving: proxies no view has seen are obstacles to every move "
                          "(rotations stay free): for the drone in indoor scenes, always or never (authors: never)",
                          choices=("indoor", "always", "never"))

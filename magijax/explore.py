@@ -54,6 +54,7 @@ from .policies import (PLANNING_POLICIES, check_policy, frontier_action, make_pl
 from .scene import Scene, clear_of_geometry, floor_below, load_scene
 from .sensor import (DEFAULT_MAX_RANGE_FRACTION, backproject_each, capture_depth, capture_depths,
                      segment_hits_mesh)
+from .truth import SHELL_FRACTION
 
 REFUSED_MEMORY = 256  # refused moves remembered per episode (a ring)
 FLOWN_MEMORY = 256  # distinct flown moves remembered per episode (a ring)
@@ -170,8 +171,19 @@ class Task:
 
 # ExploreConfig fields that are run-time values of a batch (in `Task`) or host-only (the coverage samples):
 # episodes that differ only in these can share a lockstep batch
-RUN_TIME_FIELDS = ("n_beams", "horizon", "replan_every", "safety_radii", "tolerance_radii", "n_samples",
-                   "wheel_forward", "look_first", "look_first_seen")
+RUN_TIME_FIELDS = ("n_beams", "horizon", "replan_every", "safety_radii", "safety_floor", "tolerance_radii",
+                   "n_samples", "wheel_forward", "look_first", "look_first_seen")
+
+
+def safety_radius(cfg: ExploreConfig, scene: Scene, unit: float) -> float:
+    """The planner's collision radius, metres: ``safety_radii`` median proxy radii (``unit``), and with
+    ``safety_floor`` at least the simulator's body margin (half the ground clearance, `sensor.segment_hits_mesh`'s
+    margin) plus the shell of the occupancy labels (`truth.SHELL_FRACTION` x S): surface may lie anywhere within
+    the shell of an imagined-occupied proxy."""
+    r = float(cfg.safety_radii) * float(unit)
+    if cfg.safety_floor:
+        r = max(r, 0.5 * float(scene.ground_clearance) + SHELL_FRACTION * float(scene.scale))
+    return r
 
 
 def decision_kind(policy: str) -> str:
@@ -412,7 +424,7 @@ def _setup(scene: Scene, cfg: ExploreConfig, policy: str, seed: int, start: int 
         space = scene_action_space(scene)
         pose = space.state(scene.start_indices[k_start])
     task = Task(space=space, d_th=jnp.float32(scene.scale / 2.0), tolerance=jnp.float32(cfg.tolerance_radii * unit),
-                safety=jnp.float32(cfg.safety_radii * unit),
+                safety=jnp.float32(safety_radius(cfg, scene, unit)),
                 max_range=jnp.float32(DEFAULT_MAX_RANGE_FRACTION * scene.scale), neighbours=jnp.asarray(neighbours),
                 n_beams=jnp.int32(nb), horizon=jnp.int32(nh), n_f=jnp.int32(nf),
                 look_first=jnp.asarray(looks_first(cfg, scene)),

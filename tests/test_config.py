@@ -34,7 +34,7 @@ def test_the_default_is_the_cpu_preset_and_authors_rules_apply_to_any_size():
 
 OTHER = dict(plan_height=30, plan_width=50, sensor_height=31, sensor_width=51, fov_y_deg=70.0, n_proxies=3000,
              surface_capacity=4096, points_per_view=64, n_samples=6000, n_beams=4, horizon=5, replan_every=2,
-             safety_radii=1.5, look_first="always", look_first_seen="frustum", agent="wheeled", wheel_forward=0.25, mode="exact", occupancy="oracle", tolerance_radii=3.0, online_lr=0.001,
+             safety_radii=1.5, safety_floor=True, look_first="always", look_first_seen="frustum", agent="wheeled", wheel_forward=0.25, mode="exact", occupancy="oracle", tolerance_radii=3.0, online_lr=0.001,
              online_samples=256, occupancy_budget=None, trust_carving=False, fog=0.3,
              unknown_from_model=False, fade_seen_through=False,
              mark_sensor_depth=False, keep_hidden=not PRESETS["tiny"].keep_hidden, surface_share=0.5,
