@@ -179,9 +179,9 @@ def safety_radius(cfg: ExploreConfig, scene: Scene, unit: float) -> float:
     """The planner's collision radius, metres: ``safety_radii`` median proxy radii (``unit``), and with
     ``safety_floor`` at least the simulator's body margin (half the ground clearance, `sensor.segment_hits_mesh`'s
     margin) plus the shell of the occupancy labels (`truth.SHELL_FRACTION` x S): surface may lie anywhere within
-    the shell of an imagined-occupied proxy."""
+    the shell of an imagined-occupied proxy. ``safety_radii = 0`` turns the collision test off either way."""
     r = float(cfg.safety_radii) * float(unit)
-    if cfg.safety_floor:
+    if cfg.safety_floor and r > 0:
         r = max(r, 0.5 * float(scene.ground_clearance) + SHELL_FRACTION * float(scene.scale))
     return r
 

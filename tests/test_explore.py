@@ -10,7 +10,7 @@ from conftest import moves_clear_of, write_mesh
 from magijax.actions import drone_grid
 from magijax.cli import main
 from magijax.config import resolve
-from magijax.explore import compiled_programs, explore, explore_batch, looks_first
+from magijax.explore import compiled_programs, explore, explore_batch, looks_first, safety_radius
 from magijax.gaussians import Gaussians
 from magijax.metrics import CoverageTracker, surface_samples
 from magijax.policies import frontier_action, random_action
@@ -130,6 +130,19 @@ def test_blocking_is_never_seen_or_without_carving_evidence_by_the_rule():
     np.testing.assert_array_equal(got[False, True], [False] * 4)
     np.testing.assert_array_equal(got[True, False], [True, False, False, False])
     np.testing.assert_array_equal(got[True, True], [True, True, False, False])
+
+
+def test_safety_radius_is_the_proxy_rule_or_the_body_margin_plus_the_label_shell():
+    """`explore.safety_radius`: ``safety_radii`` median proxy radii; with ``safety_floor`` at least half the
+    ground clearance plus 1.5 % of S (a 40 m scene with 1 m clearance: 0.5 + 0.6 = 1.1 m)."""
+    from types import SimpleNamespace
+
+    scene = SimpleNamespace(ground_clearance=1.0, scale=40.0)
+    plain, floor = resolve(), resolve(safety_floor=True)
+    assert safety_radius(plain, scene, 0.3) == pytest.approx(0.6)
+    assert safety_radius(floor, scene, 0.3) == pytest.approx(1.1)
+    assert safety_radius(floor, scene, 0.8) == pytest.approx(1.6)  # the proxy rule when it is the larger
+    assert safety_radius(resolve(safety_radii=0.0, safety_floor=True), scene, 0.3) == 0.0  # 0: no test
 
 
 def test_random_and_frontier_treat_blocking_proxies_as_obstacles():
