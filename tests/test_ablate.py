@@ -225,19 +225,30 @@ def test_benchmark_specs_resolve_test_scenes_by_path(tmp_path):
 
 def test_benchmarks_page_shows_the_tables_of_the_committed_result_files():
     """docs/benchmarks.md: every table row is recomputed from a committed result file by the script that
-    made it (benchmark.report, ablate.tables), so no number there is typed by hand."""
+    made it (benchmark.report, ablate.tables), so no number there is typed by hand: each block
+    ``<!-- BEGIN name -->`` holds the tables of docs/results/<name>.json; a benchmark result file without a
+    block is a superseded run, and the page links its tables (docs/results/<name>.md, which must be the
+    file's own tables too)."""
+    import re
+
     page = (ROOT / "docs" / "benchmarks.md").read_text()
     results = ROOT / "docs" / "results"
+    blocks = dict(re.findall(r"<!-- BEGIN (\S+) -->\n(.*?)<!-- END \1 -->", page, re.S))
     files = sorted(results.glob("benchmark_*.json")) + [results / "ablate.json"]
-    assert len(files) >= 3
+    assert len([f for f in files if f.stem in blocks]) >= 3
     for f in files:
         rows, meta = load_results(f)
         text = (ablate.tables(rows, meta) if f.stem == "ablate" else
                 benchmark.report(rows, meta, meta["policies"], meta["scenes"], None))
         lines = [ln for ln in text.splitlines() if ln.startswith("| ") and not ln.startswith("| ---")]
         assert len(lines) > 5, f
-        missing = [ln for ln in lines if ln not in page]
-        assert not missing, f"{f.name}: regenerate docs/benchmarks.md's tables ({missing[:2]})"
+        if f.stem in blocks:
+            shown = blocks[f.stem]
+        else:
+            assert f"results/{f.stem}.md" in page, f"{f.name}: neither a block nor a linked superseded run"
+            shown = f.with_suffix(".md").read_text()
+        missing = [ln for ln in lines if ln not in shown]
+        assert not missing, f"{f.name}: regenerate its tables ({missing[:2]})"
     ceiling = experiment_script("ceiling").table(json.loads((results / "ceiling.json").read_text()))
     assert all(ln in page for ln in ceiling.splitlines() if ln.startswith("| "))
 
