@@ -5,6 +5,7 @@
     python experiments/benchmark.py --quick              # 2 test scenes, start 0, 10 steps, tiny preset (minutes)
     python experiments/benchmark.py --full --ray auto    # starts 0-4 (the paper's five), on a cluster
     python experiments/benchmark.py --table-only         # tables and figure from the committed result file
+    python experiments/benchmark.py --merge A.json --merge B.json --results C.json   # two runs' episodes as one table
     python experiments/benchmark.py --table-only --results docs/results/dev_rerun_online_parts.json \
         --scenes castle_60m,arras_belfry --compare docs/results/imagination_dev.json:magician
                                           # two scenes' tables (printed only), paired with another file's episodes
@@ -41,8 +42,8 @@ from magijax.config import add_arguments, config_from, enable_compilation_cache,
 from magijax.grid import add_grid_arguments, index_list, positive_int, run_grid_from, script_main
 from magijax.policies import POLICIES
 from magijax.scene import SPLITS, find_scene, load_scene
-from magijax.summary import (compact, compare_table, compare_with, completeness_table, load_results, paired_table,
-                             plot_curves, policy_table, save_results, select, update_page)
+from magijax.summary import (compact, compare_table, compare_with, completeness_table, load_results, merge_results,
+                             paired_table, plot_curves, policy_table, save_results, select, update_page)
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
@@ -128,6 +129,10 @@ def main(argv=None):
     ap.add_argument("--out", default=None, help="grid folder (default runs/<results name>)")
     ap.add_argument("--results", default=None, help="result file (default docs/results/benchmark_<split>.json)")
     ap.add_argument("--table-only", action="store_true", help="tables and figure from --results, run nothing")
+    ap.add_argument("--merge", action="append", default=[], metavar="RESULTS.json",
+                    help="write --results from the episodes of these result files (parts of one experiment: the "
+                         "same split, preset, steps, starts and scenes), then its tables and figure; run nothing "
+                         "(repeatable)")
     ap.add_argument("--compare", action="append", default=[], metavar="RESULTS.json:POLICY",
                     help="paired differences of this run's POLICY episodes against the same episodes of a result "
                          "file of this script or of experiments/imagination.py (repeatable)")
@@ -147,6 +152,17 @@ def main(argv=None):
                                     else DOCS / "results" / f"benchmark_{tag}.json"))
     fig = (results.parent if args.quick else DOCS) / f"{results.stem}_coverage.png"
     policies = [p for p in args.policies.split(",") if p]
+    if args.merge:
+        if args.table_only or not args.results:
+            ap.error("--merge writes --results (give it) and excludes --table-only")
+        try:
+            rows, meta = merge_results(args.merge)
+        except (ValueError, OSError) as e:
+            ap.error(str(e))
+        meta["command"] = "python experiments/benchmark.py " + shlex.join(sys.argv[1:] if argv is None else argv)
+        meta = save_results(results, rows, meta)
+        print(write_outputs(rows, meta, results, fig, meta["policies"], meta["scenes"], args.scenes_dir, args.compare))
+        return
     if args.table_only:
         rows, meta = load_results(results)
         if args.scenes:  # the tables of these scenes only, printed; nothing is written

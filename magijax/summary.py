@@ -66,6 +66,39 @@ def save_results(path, rows: list[dict], meta: dict) -> dict:
     return meta
 
 
+MERGE_KEYS = ("split", "preset", "rules", "steps", "starts", "scenes")  # what merged result files must share
+
+
+def merge_results(paths) -> tuple[list[dict], dict]:
+    """The episodes of several result files of one experiment run in parts (e.g. the planners in one run and the
+    baselines in another) as one: (rows, meta). The files must agree on `MERGE_KEYS` and hold distinct
+    (scene, policy, start) episodes; the meta keeps each part's command, machine and date (``parts``), the
+    policies in the files' order, the first example trajectory and the latest date."""
+    rows, metas, seen = [], [], {}
+    for path in paths:
+        r, m = load_results(path)
+        if metas:
+            diff = [k for k in MERGE_KEYS if m.get(k) != metas[0].get(k)]
+            if diff:
+                raise ValueError(f"{path} differs from {paths[0]} in {', '.join(diff)}: not parts of one experiment")
+        for row in r:
+            key = (row["scene"], row["policy"], row["start"])
+            if key in seen:
+                raise ValueError(f"{path} repeats the episode {key} of {seen[key]}")
+            seen[key] = path
+        rows += r
+        metas.append(m)
+    if not metas:
+        raise ValueError("merge_results needs at least one result file")
+    policies = [p for m in metas for p in m.get("policies", [])]
+    meta = {k: metas[0].get(k) for k in MERGE_KEYS}
+    meta.update(policies=list(dict.fromkeys(policies)), date=max(m.get("date", "") for m in metas),
+                machine=" / ".join(dict.fromkeys(m.get("machine", "?") for m in metas)),
+                example=next((m["example"] for m in metas if m.get("example")), None),
+                parts=[{k: m.get(k) for k in ("command", "machine", "date", "policies")} for m in metas])
+    return rows, meta
+
+
 def load_results(path) -> tuple[list[dict], dict]:
     data = json.loads(Path(path).read_text())
     if not isinstance(data, dict) or "episodes" not in data:

@@ -20,7 +20,7 @@ from magijax.grid import resolve_jobs, run_grid
 from magijax.imagine import ImagineConfig, refresh
 from magijax.metrics import completeness
 from magijax.occupancy.backends import OccupancyBackend
-from magijax.summary import compact, load_results, mean_std, paired, save_results
+from magijax.summary import compact, load_results, mean_std, paired, save_results, select
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -221,6 +221,32 @@ def test_benchmark_specs_resolve_test_scenes_by_path(tmp_path):
           + benchmark.scene_paths(["castle_60m"], str(tmp_path / "other"))]
     assert benchmark.scene_paths(["castle_60m"], str(tmp_path / "copy"))[0].startswith(str(tmp_path))
     assert fp[0] == fp[1] != fp[2]
+
+
+def test_merged_parts_give_the_tables_of_the_whole_run(tmp_path):
+    """`summary.merge_results`: a result file split by policy into two parts merges back into the same episodes
+    and the same tables (`benchmark.report`); parts of other experiments or repeating an episode are refused."""
+    from magijax.summary import merge_results
+
+    whole = ROOT / "docs" / "results" / "benchmark_test_surface_obstacles.json"
+    rows, meta = load_results(whole)
+    parts = []
+    for pol in meta["policies"]:
+        part = tmp_path / f"{pol}.json"
+        save_results(part, select(rows, policy=pol), dict(meta, policies=[pol], command=f"part {pol}"))
+        parts.append(part)
+    merged, mmeta = merge_results(parts)
+    assert sorted(map(json.dumps, merged)) == sorted(map(json.dumps, rows))
+    assert mmeta["policies"] == meta["policies"] and [p["command"] for p in mmeta["parts"]] == ["part magician",
+                                                                                                 "part greedy"]
+    table = lambda r, m: benchmark.report(r, m, m["policies"], m["scenes"], None).split("\n", 2)[2]  # noqa: E731
+    assert table(merged, mmeta) == table(rows, meta)
+    with pytest.raises(ValueError, match="repeats the episode"):
+        merge_results([parts[0], parts[0]])
+    other = tmp_path / "other.json"
+    save_results(other, select(rows, policy="greedy"), dict(meta, policies=["greedy"], steps=50))
+    with pytest.raises(ValueError, match="steps"):
+        merge_results([parts[0], other])
 
 
 def test_benchmarks_page_shows_the_tables_of_the_committed_result_files():
