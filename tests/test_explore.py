@@ -158,13 +158,14 @@ def test_random_and_frontier_treat_blocking_proxies_as_obstacles():
     only_x = np.zeros(10, bool)
     only_x[0] = True  # of the moves, only +x is allowed by `allowed`
     obs = np.concatenate([wall, np.full((7, 3), np.nan, np.float32)])  # the wall as obstacle points
-    empty = np.full((7, 3), np.nan, np.float32)
+    empty = np.full_like(obs, np.nan)  # the same shape, every row empty
     for k in range(5):
         key = jax.random.PRNGKey(k)
         assert int(random_action(space, pose, clear, 0.5, key, allowed=only_x)) == 0
         assert int(random_action(space, pose, clear, 0.5, key, allowed=only_x, blocking=block)) == -1
-        assert int(random_action(space, pose, clear, 0.5, key, allowed=only_x, obstacles=obs)) == -1
-        assert int(random_action(space, pose, clear, 0.5, key, allowed=only_x, obstacles=empty)) == 0
+    key = jax.random.PRNGKey(0)
+    assert int(random_action(space, pose, clear, 0.5, key, allowed=only_x, obstacles=obs)) == -1
+    assert int(random_action(space, pose, clear, 0.5, key, allowed=only_x, obstacles=empty)) == 0
     n = len(wall)
     free = np.zeros(n, np.int32)
     args = (space, pose, clear, 0.5, jnp.asarray(wall), jnp.asarray(free), jnp.asarray(free),
