@@ -281,7 +281,7 @@ def _decide(st: _Statics, agent: Agent, task: Task):
     k_occ, k_act = jax.random.split(k_act)
     g, belief = imagine.refresh(st.rules, agent.gaussians, agent.belief, k_occ)
     agent = agent.replace(gaussians=g, belief=belief)
-    obstacles = imagine.surface_obstacles(st.rules, belief.map)  # the collision test of the search
+    obstacles = imagine.surface_obstacles(st.rules, belief.map)  # the search's obstacle points, for every policy
     if st.kind == "random":
         a = random_action(task.space, agent.pose, g, task.safety, k_act, refused=agent.refused, flown=agent.flown,
                           blocking=blocking(agent, task), obstacles=obstacles)

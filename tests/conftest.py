@@ -45,8 +45,8 @@ def moves_clear_of(log, skip=None):
     move is in ``skip`` (a callable of (t, p0, p1)) is not tested."""
     tested = []
     for t, (moving, (p0, p1), points, safety) in enumerate(log):
-        if not moving or np.all(p0 == p1) or len(points) == 0 or (skip is not None and skip(t, p0, p1)):
-            continue
+        if not moving or np.all(p0 == p1) or (skip is not None and skip(t, p0, p1)) or len(points) == 0:
+            continue  # ``skip`` sees every translation, whether or not there are points to test it against
         d = p1 - p0
         u = np.clip((points - p0) @ d / (d @ d), 0.0, 1.0)
         gap = np.linalg.norm(points - (p0 + u[:, None] * d), axis=1)

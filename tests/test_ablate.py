@@ -167,7 +167,7 @@ def test_wheeled_episode_moves_as_its_action_space():
     def probe(t, setups, agents, tasks):
         a = jax.device_get(jax.tree_util.tree_map(lambda x: x[0], agents))
         m = a.belief.map
-        surface = np.asarray(m.points, np.float64)[:min(int(m.point_count), m.points.shape[0])]
+        surface = np.asarray(m.points, np.float64)[np.asarray(m.valid)]  # the buffer's filled slots
         log.append((bool(a.moving), np.asarray(a.move, np.float64), surface, float(jax.device_get(tasks.safety)[0])))
 
     ep = explore_batch([dict(scene="vizdoom_my_way_home", policy="random", seed=0, occupancy="oracle",

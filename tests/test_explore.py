@@ -83,7 +83,7 @@ def test_looking_before_moving_keeps_every_move_clear_of_space_never_seen():
             m = a.belief.map
             blocks = (np.asarray(m.seen_at) == 0) | (evidence & (np.asarray(m.n_free) == 0)
                                                      & (np.asarray(m.n_surface) == 0))
-            surface = np.asarray(m.points, np.float64)[:min(int(m.point_count), m.points.shape[0])]
+            surface = np.asarray(m.points, np.float64)[np.asarray(m.valid)]  # the buffer's filled slots
             means = np.concatenate([np.asarray(a.gaussians.means, np.float64)[blocks], surface])
             log.append((bool(a.moving), np.asarray(a.move, np.float64), means, float(jax.device_get(tasks.safety)[0])))
 
