@@ -36,7 +36,7 @@ def compact(record: dict, **labels) -> dict:
                                              "occupancy", "fog", "trust_carving", "fade_seen_through",
                                              "mark_sensor_depth", "keep_hidden", "surface_share", "agent",
                                              "wheel_forward", "look_first", "look_first_seen", "unknown_from_model",
-                                             "surface_obstacles")}
+                                             "surface_obstacles", "along_moves")}
     row["checkpoint"] = (record.get("checkpoint") or {}).get("weights_sha256")  # the learned model's weights
     row.update(labels)
     return row
@@ -66,14 +66,15 @@ def save_results(path, rows: list[dict], meta: dict) -> dict:
     return meta
 
 
-MERGE_KEYS = ("split", "preset", "rules", "steps", "starts", "scenes")  # what merged result files must share
+MERGE_KEYS = ("split", "preset", "rules", "steps", "starts")  # what merged result files must share
 
 
 def merge_results(paths) -> tuple[list[dict], dict]:
     """The episodes of several result files of one experiment run in parts (e.g. the planners in one run and the
-    baselines in another) as one: (rows, meta). The files must agree on `MERGE_KEYS` and hold distinct
-    (scene, policy, start) episodes; the meta keeps each part's command, machine and date (``parts``), the
-    policies in the files' order, the first example trajectory and the latest date."""
+    baselines in another, or the outdoor and the indoor scenes) as one: (rows, meta). The files must agree on
+    `MERGE_KEYS` and hold distinct (scene, policy, start) episodes; the meta keeps each part's command, machine,
+    date, policies and scenes (``parts``), the policies and the scenes in the files' order (each once), the
+    first example trajectory and the latest date."""
     rows, metas, seen = [], [], {}
     for path in paths:
         r, m = load_results(path)
@@ -91,11 +92,13 @@ def merge_results(paths) -> tuple[list[dict], dict]:
     if not metas:
         raise ValueError("merge_results needs at least one result file")
     policies = [p for m in metas for p in m.get("policies", [])]
+    scenes = [s for m in metas for s in m.get("scenes", [])]
     meta = {k: metas[0].get(k) for k in MERGE_KEYS}
-    meta.update(policies=list(dict.fromkeys(policies)), date=max(m.get("date", "") for m in metas),
+    meta.update(policies=list(dict.fromkeys(policies)), scenes=list(dict.fromkeys(scenes)),
+                date=max(m.get("date", "") for m in metas),
                 machine=" / ".join(dict.fromkeys(m.get("machine", "?") for m in metas)),
                 example=next((m["example"] for m in metas if m.get("example")), None),
-                parts=[{k: m.get(k) for k in ("command", "machine", "date", "policies")} for m in metas])
+                parts=[{k: m.get(k) for k in ("command", "machine", "date", "policies", "scenes")} for m in metas])
     return rows, meta
 
 

@@ -241,6 +241,15 @@ def test_merged_parts_give_the_tables_of_the_whole_run(tmp_path):
                                                                                                  "part greedy"]
     table = lambda r, m: benchmark.report(r, m, m["policies"], m["scenes"], None).split("\n", 2)[2]  # noqa: E731
     assert table(merged, mmeta) == table(rows, meta)
+    # split by scene instead (the outdoor and indoor runs of a split): the scenes are the parts' in order
+    by_scene = []
+    for i, names in enumerate([meta["scenes"][:2], meta["scenes"][2:]]):
+        by_scene.append(tmp_path / f"scenes{i}.json")
+        save_results(by_scene[-1], select(rows, scene=tuple(names)), dict(meta, scenes=names))
+    merged, smeta = merge_results(by_scene)
+    assert smeta["scenes"] == meta["scenes"] and [p["scenes"] for p in smeta["parts"]] == [meta["scenes"][:2],
+                                                                                           meta["scenes"][2:]]
+    assert table(merged, smeta) == table(rows, meta)
     with pytest.raises(ValueError, match="repeats the episode"):
         merge_results([parts[0], parts[0]])
     other = tmp_path / "other.json"
