@@ -1,7 +1,15 @@
 """Shared fixtures: small procedural meshes with analytic geometry."""
 
-import atexit
 import os
+
+# the suite's programs are small and their compiles take most of its time: XLA's backend optimisation off
+# compiles them in about half the time (test_occupancy_train.py: 124 -> 72 s). Every comparison in the suite
+# is between programs compiled alike (the subprocesses a test starts inherit the flag) or against a reference
+# with a tolerance; set XLA_FLAGS=--xla_backend_optimization_level=2 (XLA's default) to test the optimised build
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+
+import atexit  # noqa: E402
 import shutil
 import tempfile
 
