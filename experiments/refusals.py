@@ -21,6 +21,14 @@ imagined-occupied proxy blocks, it prints the move's true clearance (its distanc
 nearest blocking proxies (`actions.segment_blocked`'s rule: closer than the safety radius, ahead of the
 start): distance to the move, opacity, carving counts and true occupancy. ``--out`` keeps these lines too.
 
+    python experiments/refusals.py --scene castle_60m --start 1 --along 8     # the model along every move
+
+``--along K`` also queries the episode's learned occupancy model (`OccupancyBackend.query_points`, the step's
+online-trained parameters, no carving evidence) and the true occupancy (the oracle's labels) at K points
+evenly along every translation the agent proposes (the end included, the start not), and reports how the
+largest of them separates the refused moves from the others: would a test of the model along the move have
+stopped the refusals, and how many moves that went through would it have stopped?
+
     python experiments/refusals.py --episodes runs/<grid>/episodes --out F.json   # the moves of finished episodes
 
 ``--episodes DIR[,DIR]`` runs nothing: it reads the episode files of benchmark grids (`magijax.grid`, drone
@@ -32,6 +40,7 @@ never looks along), per policy, with the refused ones among them.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -104,6 +113,8 @@ def main():
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--out", default=None, help="JSON result file (default: print only)")
     ap.add_argument("--inspect", default="", help="comma-separated steps at which to print every move's state")
+    ap.add_argument("--along", type=int, default=0, metavar="K",
+                    help="query the learned model and the true occupancy at K points along every move")
     add_arguments(ap)
     args = ap.parse_args()
     if args.episodes:
@@ -130,6 +141,7 @@ def main():
         return cache["truth"]
 
     inspected = []  # the --inspect lines, kept in --out
+    along = np.arange(1, args.along + 1, dtype=np.float64) / max(args.along, 1)  # [K] fractions of the move
 
     def probe(t, setups, agents, tasks):
         a = jax.device_get(jax.tree_util.tree_map(lambda x: x[0], agents))
@@ -138,6 +150,19 @@ def main():
         log.append(dict(move=np.asarray(a.move, np.float64), surface=np.asarray(m.points)[:n],
                         seen=np.asarray(m.seen_at) > 0, opacity=np.asarray(a.gaussians.opacity),
                         means=np.asarray(a.gaussians.means)))
+        p0, p1 = log[-1]["move"]
+        if args.along and bool(a.moving) and np.any(p0 != p1):
+            if "query" not in cache:
+                backend = setups[0].statics.rules.backend
+                if backend is None or backend.name != "learned":
+                    raise SystemExit("--along needs the learned occupancy backend")
+                cache["query"] = jax.jit(dataclasses.replace(backend, share_axis=None).query_points)
+            pts = p0 + along[:, None] * (p1 - p0)
+            model = np.asarray(cache["query"](a.belief.params, m, pts.astype(np.float32)), np.float64)
+            flown = np.asarray(a.flown)[: min(int(a.n_flown), a.flown.shape[0])]
+            known = bool(np.any(np.all(np.abs(flown - log[-1]["move"][None]) < 1e-3, axis=(1, 2))
+                                | np.all(np.abs(flown[:, ::-1] - log[-1]["move"][None]) < 1e-3, axis=(1, 2))))
+            log[-1].update(along_model=float(model.max()), along_truth=float(truth_fn()(pts).max()), flown=known)
         if t in inspect:
             task = jax.device_get(jax.tree_util.tree_map(lambda x: x[0], tasks))
             nxt, ok = task.space.successors(a.pose)
@@ -194,6 +219,20 @@ def main():
                          near_max_opacity=float(L["opacity"][near].max()), dz=float(d[2])))
     print(f"{args.scene} start {args.start} {args.policy}: {ep.refusals} refusals, final coverage "
           f"{ep.final_coverage:.3f}, AUC {ep.auc:.3f}")
+    along_rows = [dict(t=t, refused=bool(ep.refused[t]), model=L["along_model"], truth=L["along_truth"],
+                       flown=L["flown"]) for t, L in enumerate(log) if "along_model" in L]
+    if along_rows:
+        print(f"along {args.along} points of every proposed translation ({len(along_rows)}): largest model "
+              f"probability / true occupancy")
+        for r in along_rows:
+            if r["refused"]:
+                print(f"  refused at step {r['t']}: model {r['model']:.2f}, truth {r['truth']:.0f}")
+        went = [r for r in along_rows if not r["refused"] and not r["flown"]]
+        for thr in (0.5, 0.7, 0.9):
+            stop = sum(r["model"] > thr for r in along_rows if r["refused"])
+            print(f"  model > {thr}: stops {stop} of {int(ep.refusals)} refused, {sum(r['model'] > thr for r in went)}"
+                  f" of {len(went)} new moves that went through (truth: {sum(r['truth'] > 0 for r in went)} of them "
+                  f"truly occupied somewhere along)")
     print("| step | move (m) | hit at (m) | hit to seen surface (m) | move to seen surface, ahead / at start (m) | "
           "near proxies seen | max opacity | dz (m) |")
     print("|---|---|---|---|---|---|---|---|")
@@ -205,7 +244,8 @@ def main():
         Path(args.out).write_text(json.dumps(dict(scene=args.scene, start=args.start, policy=args.policy,
                                                   fields=fields, refusals=int(ep.refusals), auc=float(ep.auc),
                                                   final=float(ep.final_coverage), rows=rows,
-                                                  inspect=inspected), indent=1) + "\n")
+                                                  inspect=inspected, along=args.along, along_rows=along_rows),
+                                             indent=1) + "\n")
 
 
 if __name__ == "__main__":

@@ -107,6 +107,9 @@ class ExploreConfig:
     surface_obstacles: bool = _f(True, "every point of the surface buffer (a reservoir sample of the surface seen) is "
                                  "an obstacle to every policy's moves, not only the drawn surface Gaussians "
                                  "(authors: off)")
+    along_moves: int = _f(0, "points along each move of the current pose at which the learned occupancy model is "
+                          "asked before every policy's decision; a move through a point it calls occupied is not "
+                          "taken (flown moves excepted; other backends, 0: no test; authors: 0)")
 
     def __post_init__(self):
         hints = typing.get_type_hints(ExploreConfig)

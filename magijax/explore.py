@@ -49,8 +49,8 @@ from .occupancy.backends import default_checkpoint, load_backend
 from .occupancy.model import read_checkpoint_info
 from .occupancy.mapping import carving_evidence, init_map
 from .planner import PlannerConfig, PlanState
-from .policies import (PLANNING_POLICIES, check_policy, frontier_action, make_plan_step, proxy_neighbours,
-                       random_action)
+from .policies import (PLANNING_POLICIES, check_policy, frontier_action, make_plan_step, occupied_along,
+                       proxy_neighbours, random_action)
 from .scene import Scene, clear_of_geometry, floor_below, load_scene
 from .sensor import (DEFAULT_MAX_RANGE_FRACTION, backproject_each, capture_depth, capture_depths,
                      segment_hits_mesh)
@@ -282,14 +282,16 @@ def _decide(st: _Statics, agent: Agent, task: Task):
     g, belief = imagine.refresh(st.rules, agent.gaussians, agent.belief, k_occ)
     agent = agent.replace(gaussians=g, belief=belief)
     obstacles = imagine.surface_obstacles(st.rules, belief.map)  # the search's obstacle points, for every policy
+    stop = occupied_along(st.rules, task.space, agent.pose, belief, agent.flown)  # and its test along the moves
+    allowed = None if stop is None else ~stop
     if st.kind == "random":
-        a = random_action(task.space, agent.pose, g, task.safety, k_act, refused=agent.refused, flown=agent.flown,
-                          blocking=blocking(agent, task), obstacles=obstacles)
+        a = random_action(task.space, agent.pose, g, task.safety, k_act, allowed=allowed, refused=agent.refused,
+                          flown=agent.flown, blocking=blocking(agent, task), obstacles=obstacles)
     else:
         m = belief.map
         a, target, abandoned = frontier_action(task.space, agent.pose, g, task.safety, g.means, m.n_free,
                                                m.n_surface, task.neighbours, agent.target, agent.abandoned,
-                                               k_act, refused=agent.refused, flown=agent.flown,
+                                               k_act, allowed=allowed, refused=agent.refused, flown=agent.flown,
                                                blocking=blocking(agent, task), obstacles=obstacles)
         agent = agent.replace(target=target, abandoned=abandoned)
     return agent, a, jnp.float32(0.0)
@@ -407,7 +409,8 @@ def _setup(scene: Scene, cfg: ExploreConfig, policy: str, seed: int, start: int 
                                   unknown_from_model=cfg.unknown_from_model,
                                   fade_seen_through=cfg.fade_seen_through, mark_sensor_depth=cfg.mark_sensor_depth,
                                   keep_hidden=cfg.keep_hidden,
-                                  surface_gaussians=surface_gaussians(cfg), surface_obstacles=cfg.surface_obstacles)
+                                  surface_gaussians=surface_gaussians(cfg), surface_obstacles=cfg.surface_obstacles,
+                                  along_moves=cfg.along_moves)
     statics = _Statics(kind=decision_kind(policy), cam=cam_plan, rules=rules,
                        max_beams=nb if planning else 1, max_horizon=nh if planning else 1, mode=cfg.mode)
     neighbours = proxy_neighbours(proxies) if policy == "frontier" else np.zeros((len(proxies), 1), np.int32)

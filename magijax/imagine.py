@@ -79,6 +79,9 @@ class ImagineConfig:
         and of the random and frontier policies
         (`surface_obstacles`; the surface Gaussians are a strided subset of it, sparser than the safety
         radius on large maps), so a move may not pass within the safety radius of any surface seen.
+      along_moves: K > 0: before each decision the learned occupancy model is asked at K points evenly
+        along every move of the current pose (`policies.occupied_along`), and a move through a point it
+        calls occupied is not taken (flown moves excepted; other backends: no test). 0: none.
     """
 
     backend: OccupancyBackend | None = None
@@ -94,9 +97,12 @@ class ImagineConfig:
     keep_hidden: bool = False
     surface_gaussians: int = 0
     surface_obstacles: bool = False
+    along_moves: int = 0
 
     def __post_init__(self):
         check_rules(self.fog, self.budget, self.online_lr, self.online_samples)
+        if int(self.along_moves) < 0:
+            raise ValueError(f"along_moves must be >= 0, got {self.along_moves}")
         if int(self.online_parts) < 1:
             raise ValueError(f"online_parts must be >= 1, got {self.online_parts}")
         if int(self.surface_gaussians) < 0:
@@ -120,7 +126,8 @@ def check_rules(fog, budget, online_lr, online_samples) -> None:
 
 # The paper's own map and novelty rules (authors' code): what `ImagineConfig` turns off to match them.
 AUTHORS = dict(trust_carving=False, fog=0.0, unknown_from_model=True, fade_seen_through=False,
-               mark_sensor_depth=False, keep_hidden=False, surface_gaussians=0, surface_obstacles=False)
+               mark_sensor_depth=False, keep_hidden=False, surface_gaussians=0, surface_obstacles=False,
+               along_moves=0)
 
 
 @struct.dataclass

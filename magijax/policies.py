@@ -10,7 +10,8 @@ metrics of `explore`, so they compare fairly; only the choice of the next move d
 
 Every policy first refreshes the imagined map (`imagine.refresh`), so all see the same map, and all test
 their moves against the same obstacles (`actions.legal_moves`: imagined-occupied Gaussians, with
-``look_first`` the proxies no view has seen, with ``surface_obstacles`` the map's surface buffer). The
+``look_first`` the proxies no view has seen, with ``surface_obstacles`` the map's surface buffer; with
+``along_moves`` no move through a point the learned model calls occupied, `occupied_along`). The
 beam-search policies' planning step (`make_plan_step`: refresh, then `planner` search) and `random_action` /
 `frontier_action` are pure JAX and run inside the episode's compiled programs.
 """
@@ -21,7 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .actions import NO_ACTION, legal_moves
+from .actions import NO_ACTION, known_move, legal_moves
+from .gaussians import OCCUPIED
 from .imagine import Belief, ImagineConfig, refresh, surface_obstacles, with_surface
 from .occupancy.mapping import carving_evidence
 from .planner import PlannerConfig, PlanState
@@ -44,12 +46,15 @@ def make_plan_step(config: PlannerConfig, imagine: ImagineConfig):
     ``plan_step(state: PlanState, belief: imagine.Belief, key) -> (state, belief, Plan)``: the imagined map
     is refreshed (`imagine.refresh`: online training step, occupancy query, opacities), then the beam search
     runs on the new Gaussians (`planner.make_plan_step`), with every point of the map's surface buffer an
-    obstacle under ``imagine.surface_obstacles``. Returned state and belief carry the new Gaussians,
-    parameters, optimizer state and loss."""
+    obstacle under ``imagine.surface_obstacles`` and the first moves `occupied_along` stops not taken. Returned
+    state and belief carry the new Gaussians, parameters, optimizer state and loss."""
     search = make_search_step(config)
 
     def plan_step(state: PlanState, belief: Belief, key):
         g, belief = refresh(imagine, state.gaussians, belief, key)
+        stop = occupied_along(imagine, config.space, state.pose, belief, state.flown)
+        if stop is not None:
+            state = state.replace(first_ok=state.first_ok & ~stop)
         drawn = with_surface(imagine, g, belief.map)
         block = state.blocking
         if block is not None and block.shape[0] < drawn.opacity.shape[0]:  # the surface Gaussians: as they are
@@ -63,6 +68,29 @@ def make_plan_step(config: PlannerConfig, imagine: ImagineConfig):
         return state.replace(gaussians=g), belief, plan
 
     return plan_step
+
+
+def occupied_along(imagine: ImagineConfig, space, pose, belief: Belief, flown=None) -> jax.Array | None:
+    """``[A]`` bool: the moves of ``pose`` that pass through a point the learned occupancy model calls
+    occupied (probability > 0.5), asked at ``imagine.along_moves`` points evenly along each translation (its end
+    included, its start not) with the belief's parameters and map, without carving evidence
+    (`OccupancyBackend.query_points`). Rotations and flown moves (``flown: [M, 2, 3]``, `actions.known_move`)
+    are never stopped. None when ``along_moves`` is 0 or the backend is not the learned model.
+
+    The proxies' collision test sees a wall only through a proxy within the safety radius of the move; the
+    model answers at the points of the move itself, so it can see a wall between the proxies."""
+    k = int(imagine.along_moves)
+    if k == 0 or imagine.backend is None or imagine.backend.name != "learned":
+        return None
+    nxt, _ = space.successors(pose)
+    p0, p1 = space.position(pose), space.position(nxt)  # [3], [A, 3]
+    frac = jnp.arange(1, k + 1, dtype=jnp.float32) / k
+    points = p0 + frac[:, None, None] * (p1 - p0)  # [K, A, 3]
+    prob = imagine.backend.query_points(belief.params, belief.map, points.reshape(-1, 3))
+    stop = (jnp.max(prob.reshape(k, -1), axis=0) > OCCUPIED) & jnp.any(p1 != p0, axis=-1)
+    if flown is not None:
+        stop = stop & ~known_move(p0, p1, jnp.asarray(flown, jnp.float32))
+    return stop
 
 
 def random_action(space, pose, g, safety_radius, key, allowed=None, refused=None, flown=None,

@@ -316,3 +316,47 @@ def test_explore_hands_every_rule_of_the_config_to_the_imagined_map():
     info = json.loads(default_checkpoint().with_suffix(".json").read_text())
     assert learned.checkpoint == {"path": str(default_checkpoint()), "weights_sha256": info["weights_sha256"]}
     assert learned.statics.rules.online_lr == resolve("tiny").online_lr
+
+
+def test_occupied_along_asks_the_model_along_each_move_and_the_plan_keeps_clear():
+    """`policies.occupied_along`: the learned model asked at K points evenly along each move of the pose (the
+    end included, the start not) stops the translations through a point it calls occupied, never a rotation
+    or a flown move (either direction); the planning step's search then starts only with the other moves,
+    as the same search given those moves as not allowed (`PlanState.first_ok`)."""
+    from flax import nnx
+
+    from magijax.policies import occupied_along
+
+    cfg, icfg, state, belief, _ = setup()
+    along = dataclasses.replace(icfg, along_moves=3)
+    space, pose = cfg.space, state.pose
+    nxt, _ = space.successors(pose)
+    p0, p1 = np.asarray(space.position(pose), np.float64), np.asarray(space.position(nxt), np.float64)
+    moves = np.flatnonzero(np.any(p1 != p0, -1))
+    points = p0 + (np.arange(1, 4) / 3.0)[None, :, None] * (p1 - p0)[:, None]  # [A, 3, 3] float64
+    query = jax.jit(icfg.backend.query_points)
+
+    def stopped(params):  # [A] the float64 points' largest probability > 0.5, translations only
+        prob = np.asarray(query(params, belief.map, points.reshape(-1, 3).astype(np.float32))).reshape(-1, 3)
+        return np.isin(np.arange(len(p1)), moves) & (prob.max(1) > 0.5), prob[moves].max(1)
+
+    # shift the model's last bias so that about half of the moves pass through a point it calls occupied
+    _, p = stopped(belief.params)
+    model = nnx.merge(icfg.backend.graphdef, belief.params)
+    model.head.layers[-1].bias.value = model.head.layers[-1].bias.value - np.median(np.log(p / (1 - p)))
+    belief = belief.replace(params=nnx.split(model)[1])
+    want, _ = stopped(belief.params)
+    first = int(np.flatnonzero(want)[0])
+    flown = np.full((4, 2, 3), np.nan, np.float32)
+    flown[1] = [p1[first], p0]  # flown the other way
+    got = occupied_along(along, space, pose, belief, flown)
+    assert 1 < want.sum() < len(moves)  # some stopped, some not (rotations never)
+    np.testing.assert_array_equal(np.asarray(got), want & (np.arange(len(p1)) != first))
+    # the planning step (its online step first) avoids them: as the same search with those moves not allowed
+    _, trained, plan = jax.jit(make_plan_step(cfg, along))(state, belief, KEY)
+    want, _ = stopped(trained.params)
+    assert want.any()
+    _, _, ref = jax.jit(make_plan_step(cfg, icfg))(state.replace(first_ok=jnp.asarray(~want)), belief, KEY)
+    np.testing.assert_array_equal(plan.actions, ref.actions)
+    np.testing.assert_allclose(plan.value, ref.value, rtol=1e-6)
+    assert not want[int(plan.actions[0])]
