@@ -156,9 +156,19 @@ def main():
                 backend = setups[0].statics.rules.backend
                 if backend is None or backend.name != "learned":
                     raise SystemExit("--along needs the learned occupancy backend")
-                cache["query"] = jax.jit(dataclasses.replace(backend, share_axis=None).query_points)
+                plain = dataclasses.replace(backend, share_axis=None)
+                cache["query"] = jax.jit(plain.query_points)
+                cache["logits"] = jax.jit(plain.logits)
             pts = p0 + along[:, None] * (p1 - p0)
             model = np.asarray(cache["query"](a.belief.params, m, pts.astype(np.float32)), np.float64)
+            # the nearest proxy of each point: its carving class, and the model with its counts as evidence
+            _, near = cKDTree(log[-1]["means"]).query(pts)
+            counts = np.stack([np.asarray(m.n_free)[near], np.asarray(m.n_surface)[near]], -1).astype(np.float32)
+            free = (counts[:, 0] > 0) & (counts[:, 1] == 0)
+            with_ev = 1.0 / (1.0 + np.exp(-np.asarray(cache["logits"](a.belief.params, m, pts.astype(np.float32),
+                                                                        counts), np.float64)))
+            log[-1].update(along_evidence=float(with_ev.max()),
+                           along_not_free=float(np.where(free, 0.0, model).max()))
             flown = np.asarray(a.flown)[: min(int(a.n_flown), a.flown.shape[0])]
             known = bool(np.any(np.all(np.abs(flown - log[-1]["move"][None]) < 1e-3, axis=(1, 2))
                                 | np.all(np.abs(flown[:, ::-1] - log[-1]["move"][None]) < 1e-3, axis=(1, 2))))
@@ -220,7 +230,8 @@ def main():
     print(f"{args.scene} start {args.start} {args.policy}: {ep.refusals} refusals, final coverage "
           f"{ep.final_coverage:.3f}, AUC {ep.auc:.3f}")
     along_rows = [dict(t=t, refused=bool(ep.refused[t]), model=L["along_model"], truth=L["along_truth"],
-                       flown=L["flown"]) for t, L in enumerate(log) if "along_model" in L]
+                       flown=L["flown"], evidence=L["along_evidence"], not_free=L["along_not_free"])
+                  for t, L in enumerate(log) if "along_model" in L]
     if along_rows:
         print(f"along {args.along} points of every proposed translation ({len(along_rows)}): largest model "
               f"probability / true occupancy")
@@ -228,11 +239,14 @@ def main():
             if r["refused"]:
                 print(f"  refused at step {r['t']}: model {r['model']:.2f}, truth {r['truth']:.0f}")
         went = [r for r in along_rows if not r["refused"] and not r["flown"]]
-        for thr in (0.5, 0.7, 0.9):
-            stop = sum(r["model"] > thr for r in along_rows if r["refused"])
-            print(f"  model > {thr}: stops {stop} of {int(ep.refusals)} refused, {sum(r['model'] > thr for r in went)}"
-                  f" of {len(went)} new moves that went through (truth: {sum(r['truth'] > 0 for r in went)} of them "
-                  f"truly occupied somewhere along)")
+        print(f"  new moves that went through: {len(went)}, truly occupied somewhere along: "
+              f"{sum(r['truth'] > 0 for r in went)}")
+        for name, what in (("model", "the model"), ("evidence", "the model given the nearest proxy's carving counts"),
+                           ("not_free", "the model, 0 where the nearest proxy is carved free")):
+            for thr in (0.5, 0.7, 0.9):
+                stop = sum(r[name] > thr for r in along_rows if r["refused"])
+                print(f"  {what} > {thr}: stops {stop} of {int(ep.refusals)} refused and "
+                      f"{sum(r[name] > thr for r in went)} of the {len(went)} new moves that went through")
     print("| step | move (m) | hit at (m) | hit to seen surface (m) | move to seen surface, ahead / at start (m) | "
           "near proxies seen | max opacity | dz (m) |")
     print("|---|---|---|---|---|---|---|---|")
