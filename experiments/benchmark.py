@@ -70,10 +70,18 @@ def report(rows, meta, policies, scenes, fig_path: Path | None, compare=()) -> s
     result files (``compare``: ``FILE:POLICY`` specs, `summary.compare_with`), then the figure's link."""
     names = [Path(s).stem for s in scenes]
     indoor = [s for s in names if any(r.get("comp_pct") is not None for r in select(rows, scene=s))]
-    out = [f"Command: `{meta.get('command', '?')}`  ", f"Preset `{meta.get('preset')}`, {meta.get('steps')} steps, "
-           f"starts {meta.get('starts')}; machine: {meta.get('machine')}; date {meta.get('date')}.", "",
-           policy_table(rows, policies, names), "", "Paired differences (same scene and start), percentage points, "
-           "mean ± std over pairs:", "", paired_table(rows, "magician", [p for p in policies if p != "magician"], names)]
+    out = [f"Command: `{meta.get('command', '?')}`  "]
+    if meta.get("parts"):  # a merged file (`summary.merge_results`): each part's own command, machine and date
+        out += [f"Preset `{meta.get('preset')}`, {meta.get('steps')} steps, starts {meta.get('starts')}; the parts:", ""]
+        out += [f"- `{q.get('command')}`: {', '.join(q.get('policies') or [])}; machine: {q.get('machine')}; date "
+                f"{q.get('date')}" for q in meta["parts"]]
+        out += [""]
+    else:
+        out += [f"Preset `{meta.get('preset')}`, {meta.get('steps')} steps, starts {meta.get('starts')}; machine: "
+                f"{meta.get('machine')}; date {meta.get('date')}.", ""]
+    out += [
+        policy_table(rows, policies, names), "", "Paired differences (same scene and start), percentage points, "
+        "mean ± std over pairs:", "", paired_table(rows, "magician", [p for p in policies if p != "magician"], names)]
     if indoor:
         out += ["", "Indoor scenes, MP3D-style completeness (5 cm):", "", completeness_table(rows, policies, indoor)]
     if compare:

@@ -27,7 +27,9 @@ start): distance to the move, opacity, carving counts and true occupancy. ``--ou
 online-trained parameters, no carving evidence) and the true occupancy (the oracle's labels) at K points
 evenly along every translation the agent proposes (the end included, the start not), and reports how the
 largest of them separates the refused moves from the others: would a test of the model along the move have
-stopped the refusals, and how many moves that went through would it have stopped?
+stopped the refusals, and how many moves that went through would it have stopped? Two variants beside it: the
+model given each point's nearest proxy's carving counts as evidence, and the model with the points whose
+nearest proxy is carved free left out.
 
     python experiments/refusals.py --episodes runs/<grid>/episodes --out F.json   # the moves of finished episodes
 
@@ -48,7 +50,7 @@ import jax
 import numpy as np
 from scipy.spatial import cKDTree
 
-from magijax.actions import DRONE_ACTIONS, DRONE_DELTAS, WHEELED_ACTIONS, moves_blocked
+from magijax.actions import DRONE_ACTIONS, DRONE_DELTAS, WHEELED_ACTIONS, known_move, moves_blocked
 from magijax.config import add_arguments, overrides_from
 from magijax.explore import blocking, explore_batch
 from magijax.gaussians import OCCUPIED
@@ -169,9 +171,7 @@ def main():
                                                                         counts), np.float64)))
             log[-1].update(along_evidence=float(with_ev.max()),
                            along_not_free=float(np.where(free, 0.0, model).max()))
-            flown = np.asarray(a.flown)[: min(int(a.n_flown), a.flown.shape[0])]
-            known = bool(np.any(np.all(np.abs(flown - log[-1]["move"][None]) < 1e-3, axis=(1, 2))
-                                | np.all(np.abs(flown[:, ::-1] - log[-1]["move"][None]) < 1e-3, axis=(1, 2))))
+            known = bool(known_move(p0.astype(np.float32), p1.astype(np.float32), a.flown))  # the feature's test
             log[-1].update(along_model=float(model.max()), along_truth=float(truth_fn()(pts).max()), flown=known)
         if t in inspect:
             task = jax.device_get(jax.tree_util.tree_map(lambda x: x[0], tasks))

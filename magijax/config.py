@@ -109,7 +109,7 @@ class ExploreConfig:
                                  "(authors: off)")
     along_moves: int = _f(0, "points along each move of the current pose at which the learned occupancy model is "
                           "asked before every policy's decision; a move through a point it calls occupied is not "
-                          "taken (flown moves excepted; other backends, 0: no test; authors: 0)")
+                          "taken (flown moves excepted; 0: no test; learned backend only; authors: 0)")
 
     def __post_init__(self):
         hints = typing.get_type_hints(ExploreConfig)
@@ -133,6 +133,11 @@ class ExploreConfig:
             if getattr(self, h) * getattr(self, w) > MAX_PIXELS:
                 raise ValueError(f"{h} x {w} = {getattr(self, h)} x {getattr(self, w)} is above the cap of "
                                  f"{MAX_PIXELS} pixels; use a smaller image")
+        if self.along_moves < 0:
+            raise ValueError(f"along_moves must be >= 0 (0: no test), got {self.along_moves}")
+        if self.along_moves > 0 and self.occupancy != "learned":
+            raise ValueError(f"along_moves asks the learned occupancy model; with occupancy = {self.occupancy!r} "
+                             "set it to 0")
         if self.replan_every > self.horizon:
             raise ValueError(f"replan_every (N_f = {self.replan_every}) must not exceed horizon "
                              f"(N_d = {self.horizon})")

@@ -54,7 +54,7 @@ def make_plan_step(config: PlannerConfig, imagine: ImagineConfig):
         g, belief = refresh(imagine, state.gaussians, belief, key)
         stop = occupied_along(imagine, config.space, state.pose, belief, state.flown)
         if stop is not None:
-            state = state.replace(first_ok=state.first_ok & ~stop)
+            state = state.replace(first_ok=~stop if state.first_ok is None else state.first_ok & ~stop)
         drawn = with_surface(imagine, g, belief.map)
         block = state.blocking
         if block is not None and block.shape[0] < drawn.opacity.shape[0]:  # the surface Gaussians: as they are

@@ -91,6 +91,12 @@ def merge_results(paths) -> tuple[list[dict], dict]:
         metas.append(m)
     if not metas:
         raise ValueError("merge_results needs at least one result file")
+    base = rows[0].get("config") or {}
+    for row in rows:  # one experiment: the same settings (the fields both rows record)
+        diff = [k for k, v in (row.get("config") or {}).items() if k in base and v != base[k]]
+        if diff:
+            raise ValueError(f"{seen[(row['scene'], row['policy'], row['start'])]} ran {row['policy']} on "
+                             f"{row['scene']} with other settings ({', '.join(diff)}) than {paths[0]}")
     policies = [p for m in metas for p in m.get("policies", [])]
     scenes = [s for m in metas for s in m.get("scenes", [])]
     meta = {k: metas[0].get(k) for k in MERGE_KEYS}
@@ -99,6 +105,12 @@ def merge_results(paths) -> tuple[list[dict], dict]:
                 machine=" / ".join(dict.fromkeys(m.get("machine", "?") for m in metas)),
                 example=next((m["example"] for m in metas if m.get("example")), None),
                 parts=[{k: m.get(k) for k in ("command", "machine", "date", "policies", "scenes")} for m in metas])
+    cells = {(s, k) for s in meta["scenes"] for k in meta["starts"] or []}
+    for pol in meta["policies"]:  # one table: every policy on every scene and start of the merge
+        have = {(r["scene"], r["start"]) for r in rows if r["policy"] == pol}
+        if have != cells:
+            raise ValueError(f"the parts give {pol} {len(have)} of the {len(cells)} (scene, start) episodes of the "
+                             f"merged table ({len(meta['scenes'])} scenes x starts {meta['starts']}): not one table")
     return rows, meta
 
 

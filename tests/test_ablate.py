@@ -239,8 +239,10 @@ def test_merged_parts_give_the_tables_of_the_whole_run(tmp_path):
     assert sorted(map(json.dumps, merged)) == sorted(map(json.dumps, rows))
     assert mmeta["policies"] == meta["policies"] and [p["command"] for p in mmeta["parts"]] == ["part magician",
                                                                                                  "part greedy"]
-    table = lambda r, m: benchmark.report(r, m, m["policies"], m["scenes"], None).split("\n", 2)[2]  # noqa: E731
+    table = lambda r, m: benchmark.report(r, m, m["policies"], m["scenes"], None).split("| policy |")[1]  # noqa: E731
     assert table(merged, mmeta) == table(rows, meta)
+    head = benchmark.report(merged, mmeta, mmeta["policies"], mmeta["scenes"], None).split("| policy |")[0]
+    assert "- `part magician`: magician; machine: " in head and "- `part greedy`: greedy;" in head
     # split by scene instead (the outdoor and indoor runs of a split): the scenes are the parts' in order
     by_scene = []
     for i, names in enumerate([meta["scenes"][:2], meta["scenes"][2:]]):
@@ -256,6 +258,16 @@ def test_merged_parts_give_the_tables_of_the_whole_run(tmp_path):
     save_results(other, select(rows, policy="greedy"), dict(meta, policies=["greedy"], steps=50))
     with pytest.raises(ValueError, match="steps"):
         merge_results([parts[0], other])
+    changed = tmp_path / "changed.json"  # a part run with another setting
+    save_results(changed, [dict(r, config=dict(r["config"], fog=0.3)) for r in select(rows, policy="greedy")],
+                 dict(meta, policies=["greedy"]))
+    with pytest.raises(ValueError, match="other settings \\(fog\\)"):
+        merge_results([parts[0], changed])
+    rest = tmp_path / "greedy_rest.json"  # greedy on the other scenes, magician on two scenes only
+    save_results(rest, select(rows, policy="greedy", scene=tuple(meta["scenes"][2:])),
+                 dict(meta, policies=["greedy"], scenes=meta["scenes"][2:]))
+    with pytest.raises(ValueError, match="not one table"):
+        merge_results([by_scene[0], rest])
 
 
 def test_benchmarks_page_shows_the_tables_of_the_committed_result_files():

@@ -318,45 +318,50 @@ def test_explore_hands_every_rule_of_the_config_to_the_imagined_map():
     assert learned.statics.rules.online_lr == resolve("tiny").online_lr
 
 
-def test_occupied_along_asks_the_model_along_each_move_and_the_plan_keeps_clear():
-    """`policies.occupied_along`: the learned model asked at K points evenly along each move of the pose (the
-    end included, the start not) stops the translations through a point it calls occupied, never a rotation
-    or a flown move (either direction); the planning step's search then starts only with the other moves,
-    as the same search given those moves as not allowed (`PlanState.first_ok`)."""
-    from flax import nnx
+@dataclasses.dataclass(frozen=True)
+class BoxesAlong(OccupancyBackend):
+    """The learned backend (its proxy queries are the network's) whose `query_points` answers 1 inside cubes
+    of half-width 0.05 m around ``boxes`` and 0 elsewhere: an analytic occupancy for `occupied_along`."""
 
+    boxes: tuple = ()
+
+    def query_points(self, params, map_state, points):
+        c = jnp.asarray(self.boxes, jnp.float32).reshape(-1, 3)
+        return jnp.any(jnp.all(jnp.abs(points[:, None] - c[None]) <= 0.05, -1), -1).astype(jnp.float32)
+
+
+def test_occupied_along_asks_the_model_along_each_move_and_the_plan_keeps_clear():
+    """`policies.occupied_along` against analytic occupancy: a move is stopped when one of its K = 3 points
+    (1/3, 2/3 and the end of the move) is occupied, not for occupancy between them, beyond the end or at the
+    start, never a rotation (all its points are the start), never a flown move; the planning step then
+    starts with another move than the one it takes without the test, as the same search given the stopped
+    moves as not allowed (`PlanState.first_ok`)."""
     from magijax.policies import occupied_along
 
     cfg, icfg, state, belief, _ = setup()
-    along = dataclasses.replace(icfg, along_moves=3)
     space, pose = cfg.space, state.pose
     nxt, _ = space.successors(pose)
     p0, p1 = np.asarray(space.position(pose), np.float64), np.asarray(space.position(nxt), np.float64)
-    moves = np.flatnonzero(np.any(p1 != p0, -1))
-    points = p0 + (np.arange(1, 4) / 3.0)[None, :, None] * (p1 - p0)[:, None]  # [A, 3, 3] float64
-    query = jax.jit(icfg.backend.query_points)
-
-    def stopped(params):  # [A] the float64 points' largest probability > 0.5, translations only
-        prob = np.asarray(query(params, belief.map, points.reshape(-1, 3).astype(np.float32))).reshape(-1, 3)
-        return np.isin(np.arange(len(p1)), moves) & (prob.max(1) > 0.5), prob[moves].max(1)
-
-    # shift the model's last bias so that about half of the moves pass through a point it calls occupied
-    _, p = stopped(belief.params)
-    model = nnx.merge(icfg.backend.graphdef, belief.params)
-    model.head.layers[-1].bias.value = model.head.layers[-1].bias.value - np.median(np.log(p / (1 - p)))
-    belief = belief.replace(params=nnx.split(model)[1])
-    want, _ = stopped(belief.params)
-    first = int(np.flatnonzero(want)[0])
-    flown = np.full((4, 2, 3), np.nan, np.float32)
-    flown[1] = [p1[first], p0]  # flown the other way
-    got = occupied_along(along, space, pose, belief, flown)
-    assert 1 < want.sum() < len(moves)  # some stopped, some not (rotations never)
-    np.testing.assert_array_equal(np.asarray(got), want & (np.arange(len(p1)) != first))
-    # the planning step (its online step first) avoids them: as the same search with those moves not allowed
-    _, trained, plan = jax.jit(make_plan_step(cfg, along))(state, belief, KEY)
-    want, _ = stopped(trained.params)
-    assert want.any()
-    _, _, ref = jax.jit(make_plan_step(cfg, icfg))(state.replace(first_ok=jnp.asarray(~want)), belief, KEY)
+    moves = [int(a) for a in np.flatnonzero(np.any(p1 != p0, -1))]
+    plain = dataclasses.replace(icfg, backend=BoxesAlong("learned", TINY, icfg.backend.graphdef))
+    ref_step = jax.jit(make_plan_step(cfg, plain))
+    _, _, free = ref_step(state, belief, KEY)
+    best = int(free.actions[0])  # the first move without the test
+    assert best in moves and len(moves) == 4
+    mid, end, flown_move = [a for a in moves if a != best]
+    at = lambda a, f: tuple(p0 + f * (p1[a] - p0))  # noqa: E731  the point at fraction f of move a
+    boxes = (at(best, 2 / 3), at(mid, 0.5), at(mid, 1.3), at(end, 1.0), at(flown_move, 1.0), tuple(p0))
+    along = dataclasses.replace(plain, backend=dataclasses.replace(plain.backend, boxes=boxes), along_moves=3)
+    flown = np.full((3, 2, 3), np.nan, np.float32)
+    flown[2] = [p0, p1[flown_move]]
+    want = np.isin(np.arange(len(p1)), [best, end])
+    np.testing.assert_array_equal(np.asarray(occupied_along(along, space, pose, belief, flown)), want)
+    np.testing.assert_array_equal(np.asarray(occupied_along(along, space, pose, belief)),
+                                  want | (np.arange(len(p1)) == flown_move))
+    # the planning step (no flown moves here): as the same search with those moves not allowed
+    _, _, plan = jax.jit(make_plan_step(cfg, along))(state, belief, KEY)
+    want[flown_move] = True
+    _, _, ref = ref_step(state.replace(first_ok=jnp.asarray(~want)), belief, KEY)
     np.testing.assert_array_equal(plan.actions, ref.actions)
     np.testing.assert_allclose(plan.value, ref.value, rtol=1e-6)
-    assert not want[int(plan.actions[0])]
+    assert not want[int(plan.actions[0])] and int(plan.actions[0]) != best

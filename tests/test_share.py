@@ -11,6 +11,7 @@ import textwrap
 import numpy as np
 import pytest
 
+from magijax.config import HOST_DEVICE_FLAG
 from magijax.explore import view_lanes
 
 SHARDED = textwrap.dedent("""
@@ -72,7 +73,8 @@ TWO_DEVICES = textwrap.dedent("""
 
 @pytest.fixture(scope="module")
 def two_devices() -> dict:
-    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"))
+    flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(HOST_DEVICE_FLAG)]
+    env = dict(os.environ, XLA_FLAGS=" ".join(flags + [f"{HOST_DEVICE_FLAG}=2"]))
     res = subprocess.run([sys.executable, "-c", TWO_DEVICES], env=env, capture_output=True, text=True, timeout=600,
                          cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     assert res.returncode == 0, res.stderr[-3000:]

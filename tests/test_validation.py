@@ -59,7 +59,9 @@ def test_cli_values_are_refused_with_one_line(capsys, tmp_path, flags, says):
 def test_explore_config_fields_are_checked():
     for bad, says in [(dict(horizon=3, replan_every=5), "must not exceed"), (dict(n_beams=1.5), "n_beams must be int"),
                       (dict(occupancy="magic"), "occupancy must be one of"), (dict(tolerance_radii=-1.0), ">= 0"),
-                      (dict(fov_y_deg=180.0), "fov_y_deg"), (dict(n_beams=300), "above the cap")]:
+                      (dict(fov_y_deg=180.0), "fov_y_deg"), (dict(n_beams=300), "above the cap"),
+                      (dict(along_moves=-1), "along_moves must be >= 0"),
+                      (dict(along_moves=4, occupancy="carving"), "along_moves asks the learned")]:
         with pytest.raises(ValueError, match=says):
             resolve("tiny", **bad)
     with pytest.raises(ValueError, match="unknown explore settings.*n_beamz"):
