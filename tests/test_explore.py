@@ -13,7 +13,7 @@ from magijax.config import resolve
 from magijax.explore import compiled_programs, explore, explore_batch, looks_first, safety_radius
 from magijax.gaussians import Gaussians
 from magijax.metrics import CoverageTracker, surface_samples
-from magijax.policies import frontier_action, random_action
+from magijax.policies import frontier_action, occupied_along, random_action
 from magijax.report import METRICS_KEYS
 from magijax.scene import load_scene
 from magijax.sensor import segment_hits_mesh
@@ -174,6 +174,24 @@ def test_random_and_frontier_treat_blocking_proxies_as_obstacles():
     b, _, _ = frontier_action(*args, allowed=only_x, blocking=block)
     c, _, _ = frontier_action(*args, allowed=only_x, obstacles=obs)
     assert int(a) == 0 and int(b) == -1 and int(c) == -1
+
+
+def test_random_policy_takes_no_move_the_model_along_it_stops():
+    """With ``along_moves`` the random policy never takes a move `occupied_along` stops, recomputed at every
+    step from the map, weights and flown moves it decided with (the episode's learned model; ``look_first``
+    off so that translations are open); some moves were stopped, and some translations taken."""
+    log = []
+
+    def probe(t, setups, agents, tasks):
+        a = jax.device_get(jax.tree_util.tree_map(lambda x: x[0], agents))
+        task = jax.device_get(jax.tree_util.tree_map(lambda x: x[0], tasks))
+        log.append(np.asarray(occupied_along(setups[0].statics.rules, task.space, a.pose, a.belief, a.flown)))
+
+    ep = explore_batch([dict(scene="vizdoom_my_way_home", policy="random", seed=0, along_moves=4,
+                             look_first="never")], 10, "tiny", probe=probe)[0]
+    taken = [int(a) for a in ep.actions]
+    assert all(a < 0 or not stop[a] for a, stop in zip(taken, log)), (taken, log)
+    assert sum(stop.sum() for stop in log) > 0 and any(0 <= a < 6 for a in taken)
 
 
 def test_cli_episode_outputs_and_coverage_from_reconstruction(tmp_path):
