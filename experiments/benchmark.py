@@ -70,15 +70,14 @@ def report(rows, meta, policies, scenes, fig_path: Path | None, compare=()) -> s
     result files (``compare``: ``FILE:POLICY`` specs, `summary.compare_with`), then the figure's link."""
     names = [Path(s).stem for s in scenes]
     indoor = [s for s in names if any(r.get("comp_pct") is not None for r in select(rows, scene=s))]
+    setting = f"Preset `{meta.get('preset')}`, {meta.get('steps')} steps, starts {meta.get('starts')}"
     out = [f"Command: `{meta.get('command', '?')}`  "]
     if meta.get("parts"):  # a merged file (`summary.merge_results`): each part's own command, machine and date
-        out += [f"Preset `{meta.get('preset')}`, {meta.get('steps')} steps, starts {meta.get('starts')}; the parts:", ""]
-        out += [f"- `{q.get('command')}`: {', '.join(q.get('policies') or [])}; machine: {q.get('machine')}; date "
-                f"{q.get('date')}" for q in meta["parts"]]
-        out += [""]
+        out += [f"{setting}; the parts:", ""] + [
+            f"- `{q.get('command')}`: {', '.join(q.get('policies') or [])}; machine: {q.get('machine')}; date "
+            f"{q.get('date')}" for q in meta["parts"]] + [""]
     else:
-        out += [f"Preset `{meta.get('preset')}`, {meta.get('steps')} steps, starts {meta.get('starts')}; machine: "
-                f"{meta.get('machine')}; date {meta.get('date')}.", ""]
+        out += [f"{setting}; machine: {meta.get('machine')}; date {meta.get('date')}.", ""]
     out += [
         policy_table(rows, policies, names), "", "Paired differences (same scene and start), percentage points, "
         "mean ± std over pairs:", "", paired_table(rows, "magician", [p for p in policies if p != "magician"], names)]
@@ -139,8 +138,8 @@ def main(argv=None):
     ap.add_argument("--table-only", action="store_true", help="tables and figure from --results, run nothing")
     ap.add_argument("--merge", action="append", default=[], metavar="RESULTS.json",
                     help="write --results from the episodes of these result files (parts of one experiment: the "
-                         "same split, preset, steps, starts and scenes), then its tables and figure; run nothing "
-                         "(repeatable)")
+                         "same split, preset, rules, steps, starts and settings, together every policy on every "
+                         "scene once), then its tables and figure; run nothing (repeatable)")
     ap.add_argument("--compare", action="append", default=[], metavar="RESULTS.json:POLICY",
                     help="paired differences of this run's POLICY episodes against the same episodes of a result "
                          "file of this script or of experiments/imagination.py (repeatable)")
