@@ -37,6 +37,19 @@ nearest proxy is carved free left out.
 episodes only) and counts every translation by its direction against the camera's view at its start
 (forward: cosine > 0.5, back: < -0.5, side: between, vertical: the z moves, which the view's +-60 deg pitch
 never looks along), per policy, with the refused ones among them.
+
+    python experiments/refusals.py --episodes DIR --seen-free 48 --out F.json   # what the depth images saw
+
+``--seen-free K`` (with ``--episodes``) asks of every translation what the agent's depth images (those of the
+planning camera, the ones `ExploreConfig.seen_moves` keeps, at every pose up to the decision, cast again on the
+true mesh; ``--seen-camera sensor`` for the sensor's) had seen along it, at K points evenly along the
+simulator's test (the move's centreline, to its length plus the body margin), by `actions.seen_points`: a
+point is seen free when some earlier view has it inside its image, in front of the depth of its pixel and of
+the 8 around it by more than the margin (no hit within the sensor range: free to the range), in shadow when
+views had it inside their images and none saw it free, and unseen when no view had it inside. A move is free
+when all its points are, in shadow when any point is, else unseen. Counted per policy and scene kind, refused
+ones apart: would a rule "move only through space seen free" (or "never through shadow") have stopped the
+refusals, and what would it have stopped that went through?
 """
 
 from __future__ import annotations
@@ -47,6 +60,7 @@ import json
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -105,6 +119,65 @@ def directions(folders) -> dict:
     return out
 
 
+SEEN_CLASSES = ("free", "shadow", "unseen")  # `actions.SEEN_FREE`, `SEEN_SHADOW`, `SEEN_NONE`
+
+
+def seen_free(folders, samples: int, camera: str = "plan") -> dict:
+    """Per policy and scene kind: translations and refused ones by the class of `actions.seen_points` (the
+    worst point of the move), with each refusal's (scene, start, step, class, distance to its first point not
+    seen free); from the episode files under ``folders`` (drone episodes)."""
+    from magijax.actions import ViewMemory, scene_action_space, seen_points
+    from magijax.camera import Camera
+    from magijax.sensor import DEFAULT_MAX_RANGE_FRACTION, capture_depth
+
+    @jax.jit
+    def classes(cam, mem, t, pts, margin):  # the views up to step t: the later slots emptied (zero poses)
+        kept = jnp.arange(mem.c2w.shape[0]) <= t
+        return seen_points(cam, mem.replace(c2w=jnp.where(kept[:, None, None], mem.c2w, 0.0)), pts, margin)
+
+    out: dict = {}
+    scenes: dict = {}
+    files = sorted(f for d in folders for f in Path(d).rglob("*.json"))
+    for f in files:
+        ep = json.loads(f.read_text())
+        cfg = ep.get("config", {})
+        if cfg.get("agent", "drone") != "drone":
+            continue
+        if ep["scene"] not in scenes:
+            sc = load_scene(ep["scene"])
+            scenes[ep["scene"]] = (sc, np.asarray(scene_action_space(sc).cell_size, np.float64))
+        scene, cell = scenes[ep["scene"]]
+        which = "plan" if camera == "plan" else "sensor"
+        cam = Camera.from_fov(cfg[f"{which}_height"], cfg[f"{which}_width"], cfg["fov_y_deg"])
+        c2w = np.asarray(ep["c2w"], np.float64)
+        max_range = DEFAULT_MAX_RANGE_FRACTION * scene.scale
+        depths = capture_depth(scene, cam, c2w.astype(np.float32), max_range)
+        margin = 0.5 * scene.ground_clearance
+        mem = ViewMemory.empty(cam.height, cam.width, capacity=len(c2w))
+        for pose, depth in zip(c2w, depths):
+            mem = mem.remember(pose.astype(np.float32), depth, max_range)
+        r = out.setdefault(f"{ep['policy']} {scene.kind}", {
+            "episodes": 0, "moves": dict.fromkeys(SEEN_CLASSES, 0), "refused": dict.fromkeys(SEEN_CLASSES, 0),
+            "refusals": []})
+        r["episodes"] += 1
+        for t, a in enumerate(ep["actions"]):
+            if move_kind(int(a), c2w[t]) is None:
+                continue
+            p0 = c2w[t, :3, 3]
+            delta = DRONE_DELTAS[int(a)][:3] * cell
+            length = float(np.linalg.norm(delta))
+            s = np.arange(1, samples + 1) / samples * (length + margin)
+            pts = p0 + s[:, None] * (delta / length)
+            cls = np.asarray(classes(cam, mem, jnp.int32(t), pts.astype(np.float32), margin))
+            kind = SEEN_CLASSES[int(cls.max())]
+            r["moves"][kind] += 1
+            if ep["refused"][t]:
+                r["refused"][kind] += 1
+                first = float(s[np.flatnonzero(cls > 0)[0]]) if np.any(cls > 0) else None
+                r["refusals"].append([ep["scene"], ep["start"], t, kind, first, length])
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--episodes", default="", help="comma-separated grid episode folders: count the moves "
@@ -117,8 +190,28 @@ def main():
     ap.add_argument("--inspect", default="", help="comma-separated steps at which to print every move's state")
     ap.add_argument("--along", type=int, default=0, metavar="K",
                     help="query the learned model and the true occupancy at K points along every move")
+    ap.add_argument("--seen-free", type=int, default=0, metavar="K",
+                    help="with --episodes: classify every translation by what the depth images saw at K points "
+                         "along it")
+    ap.add_argument("--seen-camera", default="plan", choices=("plan", "sensor"),
+                    help="--seen-free: the depth images of the planning camera or of the sensor")
     add_arguments(ap)
     args = ap.parse_args()
+    if args.episodes and args.seen_free:
+        res = seen_free([d for d in args.episodes.split(",") if d], args.seen_free, args.seen_camera)
+        print("| policy, scenes | episodes | translations | " + " | ".join(f"{k}: moves / refused" for k in SEEN_CLASSES)
+              + " |")
+        print("|---|---|---|" + "---|" * len(SEEN_CLASSES))
+        for key, r in res.items():
+            print(f"| {key} | {r['episodes']} | {sum(r['moves'].values())} | "
+                  + " | ".join(f"{r['moves'][k]} / {r['refused'][k]}" for k in SEEN_CLASSES) + " |")
+            for row in r["refusals"]:
+                print(f"    refused: {row}")
+        if args.out:
+            Path(args.out).write_text(json.dumps(dict(episodes=args.episodes.split(","), samples=args.seen_free,
+                                                      camera=args.seen_camera,
+                                                      policies=res), indent=1) + "\n")
+        return
     if args.episodes:
         res = directions([d for d in args.episodes.split(",") if d])
         print("| policy | episodes | translations | " + " | ".join(f"{k}: moves / refused" for k in MOVE_KINDS)

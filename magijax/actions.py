@@ -22,7 +22,9 @@ it stays in the camera box and does not bring the camera within ``safety_radius`
 Gaussian (opacity > 0.5) anywhere along its straight segment (`segment_blocked`), of a Gaussian marked
 ``blocking`` (space no view has seen, with "look before moving": `config.ExploreConfig.look_first`), or of an
 optional obstacle point (the map's surface buffer: `config.ExploreConfig.surface_obstacles`). The true mesh
-is never consulted here.
+is never consulted here. `moves_unseen` tests a move against the depth images the agent kept
+(`ViewMemory`): whether its centreline crosses space they saw only behind a surface, or none had in view
+(`config.ExploreConfig.seen_moves`).
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from .camera import pose_matrix
+from .camera import nearest_pixel, pose_matrix
 from .gaussians import OCCUPIED
 
 # The drone pose grid (the paper): elevation steps, azimuth steps over 360 deg, and the grid derived from the
@@ -492,3 +494,94 @@ def legal_moves(space: ActionSpace, state, g, safety_radius, refused=None, flown
     if refused is not None:
         blocked = blocked | known_move(p0, p1, jnp.asarray(refused, jnp.float32))
     return nxt, ok & ~blocked
+
+
+# ------------------------------------------------------------------------------ what the views saw
+
+
+VIEW_MEMORY = 128  # depth images an agent keeps (`ViewMemory`): every view of a 100-step episode
+VIEW_ROWS = 64     # at most this many rows per kept image: a taller one is min-pooled by an integer factor
+SEEN_FREE, SEEN_SHADOW, SEEN_NONE = 0, 1, 2  # `seen_points`' classes
+
+
+@struct.dataclass
+class ViewMemory:
+    """The agent's last `VIEW_MEMORY` depth images, for `moves_unseen` (a ring: view i in slot i % V).
+
+    Attributes:
+      c2w: ``[V, 4, 4]`` poses of the kept views (zeros in empty slots).
+      reach: ``[V, h, w]`` each cell's free depth: the least z-depth of its pixels and of the pixels of the 8
+        cells around it, the sensor range where a pixel has no hit. A point in front of it lies in space every
+        nearby ray crossed. ``h, w`` are the camera's size divided by ``pool`` (rounded up).
+      count: int32 views so far.
+      pool: static pooling factor (pixels per cell side).
+    """
+
+    c2w: jax.Array
+    reach: jax.Array
+    count: jax.Array
+    pool: int = struct.field(pytree_node=False, default=1)
+
+    @classmethod
+    def empty(cls, height: int, width: int, capacity: int = VIEW_MEMORY) -> "ViewMemory":
+        """No views yet, for depth images of ``height x width`` pixels."""
+        pool = -(-int(height) // VIEW_ROWS)
+        h, w = -(-int(height) // pool), -(-int(width) // pool)
+        return cls(c2w=jnp.zeros((capacity, 4, 4), jnp.float32), reach=jnp.zeros((capacity, h, w), jnp.float32),
+                   count=jnp.zeros((), jnp.int32), pool=pool)
+
+    def remember(self, c2w, depth, max_range) -> "ViewMemory":
+        """The memory with one more view: ``c2w [4, 4]`` and its z-depth ``[H, W]`` (0 = no hit within
+        ``max_range``, which then counts as the depth)."""
+        d = jnp.where(depth > 0, depth, max_range).astype(jnp.float32)
+        f = self.pool
+        h, w = self.reach.shape[1:]
+        d = jnp.pad(d, ((0, h * f - d.shape[0]), (0, w * f - d.shape[1])), mode="edge")
+        d = jnp.min(d.reshape(h, f, w, f), axis=(1, 3))
+        pad = jnp.pad(d, 1, mode="edge")
+        reach = jnp.min(jnp.stack([pad[i:i + h, j:j + w] for i in range(3) for j in range(3)]), axis=0)
+        slot = self.count % self.c2w.shape[0]
+        return self.replace(c2w=self.c2w.at[slot].set(jnp.asarray(c2w, jnp.float32)),
+                            reach=self.reach.at[slot].set(reach), count=self.count + 1)
+
+
+def seen_points(cam, memory: ViewMemory, points, margin) -> jax.Array:
+    """``[P]`` int32 class of each point ``[P, 3]`` against the kept views: `SEEN_FREE` when some view has it
+    inside its image and in front of its cell's free depth by more than ``margin`` (metres), else
+    `SEEN_SHADOW` when some view has it inside its image (only behind a surface), else `SEEN_NONE`.
+    ``cam``: the intrinsics of the kept depth images (before pooling)."""
+    pts = jnp.asarray(points, jnp.float32)
+
+    def view(c2w, reach):  # an empty slot's zero pose puts every point at z = 0, inside no image
+        row, col, z, inside = nearest_pixel(cam, c2w, pts)
+        return inside & (z < reach[row // memory.pool, col // memory.pool] - margin), inside
+
+    free, inside = jax.vmap(view)(memory.c2w, memory.reach)
+    return jnp.where(jnp.any(free, 0), SEEN_FREE,
+                     jnp.where(jnp.any(inside, 0), SEEN_SHADOW, SEEN_NONE)).astype(jnp.int32)
+
+
+SEEN_SAMPLES = 32  # points along each move at which `moves_unseen` asks the views
+
+
+def moves_unseen(space: ActionSpace, state, memory: ViewMemory, cam, margin, unseen_blocks, flown=None,
+                 samples: int = SEEN_SAMPLES) -> jax.Array:
+    """``[A]`` bool: the translations of one pose through space the kept views saw only behind a surface
+    (`SEEN_SHADOW`), and with ``unseen_blocks`` (a bool, run-time) also through space no view had inside
+    its image (`SEEN_NONE`). Asked at ``samples`` points evenly along the simulator's test of the move
+    (`sensor.segment_hits_mesh`: its straight centreline, to its length plus the body margin ``margin``),
+    the start not included. Rotations and flown moves (``flown: [M, 2, 3]``, `known_move`) are never stopped."""
+    nxt, _ = space.successors(state)
+    p0, p1 = space.position(state), space.position(nxt)  # [3], [A, 3]
+    d = p1 - p0
+    length = jnp.linalg.norm(d, axis=-1)  # [A]
+    unit = d / jnp.where(length > 0, length, 1.0)[:, None]
+    frac = jnp.arange(1, samples + 1, dtype=jnp.float32) / samples
+    s = frac[:, None] * (length + jnp.asarray(margin, jnp.float32))[None, :]  # [K, A]
+    points = p0 + s[..., None] * unit  # [K, A, 3]
+    cls = seen_points(cam, memory, points.reshape(-1, 3), margin).reshape(samples, -1)
+    bad = (cls == SEEN_SHADOW) | (jnp.asarray(unseen_blocks, bool) & (cls == SEEN_NONE))
+    stop = jnp.any(bad, axis=0) & (length > 0)
+    if flown is not None:
+        stop = stop & ~known_move(p0, p1, jnp.asarray(flown, jnp.float32))
+    return stop

@@ -5,10 +5,12 @@ Each step t = 0 .. steps:
    coverage metric, once at the planning resolution for the map;
 2. back-project and update coverage (`metrics.CoverageTracker`) and the reconstruction;
 3. the imagined map takes the view (`imagine.observe`: the map's surface buffer, camera history and carving,
-   and the novelty of the Gaussians observed from the visited pose);
+   and the novelty of the Gaussians observed from the visited pose); the agent keeps the view's depth image
+   (`actions.ViewMemory`, for ``seen_moves``);
 4. (t < steps) choose the next move with the policy: the beam-search policies run the planning step
    (`policies.make_plan_step`: imagined-map refresh -> Gaussian opacities -> beam search) when their N_f
-   planned moves are used up and execute its first N_f moves;
+   planned moves are used up and execute its first N_f moves; with ``seen_moves`` no first move goes through
+   space the kept depth images saw only behind a surface (`unseen_stop`);
 5. execute it. The simulator refuses a move whose segment meets the true mesh (`sensor.segment_hits_mesh`,
    with a margin of half the ground clearance): the agent stays, the step still counts, the refusal is
    counted, and a beam-search policy replans at once. Refused moves are invalid for every policy from then
@@ -40,7 +42,7 @@ import numpy as np
 from flax import struct
 
 from . import imagine
-from .actions import NO_ACTION, empty_moves, known_move, scene_action_space
+from .actions import NO_ACTION, ViewMemory, empty_moves, known_move, moves_unseen, scene_action_space
 from .camera import Camera, angles_from_c2w
 from .config import ExploreConfig, resolve, rules_name
 from .gaussians import Gaussians, radii_from_knn, sample_proxies
@@ -148,6 +150,7 @@ class Agent:
     pending: Any          # the pose the last chosen move leads to (the simulator decides whether it is reached)
     moving: jax.Array     # bool: a move is pending (the last decision chose one)
     move: jax.Array       # [2, 3] its start and end positions
+    views: ViewMemory     # its last depth images (planning resolution), for the seen_moves test
 
 
 @struct.dataclass
@@ -166,13 +169,15 @@ class Task:
     n_f: jax.Array        # N_f: planned moves executed before the next plan (greedy 1)
     look_first: jax.Array  # bool: the proxies no view has seen are obstacles (config look_first)
     look_evidence: jax.Array  # bool: with look_first, so are those with no carving evidence (look_first_seen)
+    seen_moves: jax.Array  # bool: no translation through space seen only behind a surface (config seen_moves)
+    margin: jax.Array     # the simulator's body margin (half the ground clearance)
     active: jax.Array     # False for the padding episodes of a batch (they compute nothing)
 
 
 # ExploreConfig fields that are run-time values of a batch (in `Task`) or host-only (the coverage samples):
 # episodes that differ only in these can share a lockstep batch
 RUN_TIME_FIELDS = ("n_beams", "horizon", "replan_every", "safety_radii", "safety_floor", "tolerance_radii",
-                   "n_samples", "wheel_forward", "look_first", "look_first_seen")
+                   "n_samples", "wheel_forward", "look_first", "look_first_seen", "seen_moves")
 
 
 def safety_radius(cfg: ExploreConfig, scene: Scene, unit: float) -> float:
@@ -237,7 +242,7 @@ def observe_view(st: _Statics, agent: Agent, task: Task, c2w, depth) -> Agent:
     """The imagined map takes the real view ``depth [H, W]`` (planning resolution) at ``c2w [4, 4]``."""
     g, belief = imagine.observe(st.rules, agent.gaussians, agent.belief, st.cam, c2w, depth, task.tolerance,
                                 task.max_range, st.mode)
-    return agent.replace(gaussians=g, belief=belief)
+    return agent.replace(gaussians=g, belief=belief, views=agent.views.remember(c2w, depth, task.max_range))
 
 
 def blocking(agent: Agent, task: Task) -> jax.Array:
@@ -249,6 +254,14 @@ def blocking(agent: Agent, task: Task) -> jax.Array:
     return task.look_first & ((m.seen_at == 0) | (task.look_evidence & unknown))
 
 
+def unseen_stop(st: _Statics, agent: Agent, task: Task) -> jax.Array:
+    """``[A]`` bool: the moves of the current pose the ``seen_moves`` rule stops (`actions.moves_unseen` on the
+    agent's kept views: through space they saw only behind a surface, and with ``task.look_first`` through
+    space none had in its image); none when the rule is off."""
+    stop = moves_unseen(task.space, agent.pose, agent.views, st.cam, task.margin, task.look_first, agent.flown)
+    return task.seen_moves & stop
+
+
 def plan(st: _Statics, agent: Agent, task: Task, key):
     """The beam-search policies' planning step (`policies.make_plan_step`: refresh, then search) with the
     episode's run-time N_b / N_d: (agent with the refreshed map, `planner.Plan`)."""
@@ -256,7 +269,8 @@ def plan(st: _Statics, agent: Agent, task: Task, key):
                            safety_radius=task.safety, max_beams=st.max_beams, max_horizon=st.max_horizon,
                            mode=st.mode, view_axis=st.view_axis)
     state = PlanState.create(config, agent.gaussians, agent.pose, n_beams=task.n_beams, horizon=task.horizon,
-                             refused=agent.refused, flown=agent.flown, blocking=blocking(agent, task))
+                             first_ok=~unseen_stop(st, agent, task), refused=agent.refused, flown=agent.flown,
+                             blocking=blocking(agent, task))
     state, belief, p = make_plan_step(config, st.rules)(state, agent.belief, key)
     return agent.replace(gaussians=state.gaussians, belief=belief), p
 
@@ -283,7 +297,8 @@ def _decide(st: _Statics, agent: Agent, task: Task):
     agent = agent.replace(gaussians=g, belief=belief)
     obstacles = imagine.surface_obstacles(st.rules, belief.map)  # the search's obstacle points, for every policy
     stop = occupied_along(st.rules, task.space, agent.pose, belief, agent.flown)  # and its test along the moves
-    allowed = None if stop is None else ~stop
+    stop = unseen_stop(st, agent, task) if stop is None else stop | unseen_stop(st, agent, task)
+    allowed = ~stop
     if st.kind == "random":
         a = random_action(task.space, agent.pose, g, task.safety, k_act, allowed=allowed, refused=agent.refused,
                           flown=agent.flown, blocking=blocking(agent, task), obstacles=obstacles)
@@ -431,7 +446,9 @@ def _setup(scene: Scene, cfg: ExploreConfig, policy: str, seed: int, start: int 
                 max_range=jnp.float32(DEFAULT_MAX_RANGE_FRACTION * scene.scale), neighbours=jnp.asarray(neighbours),
                 n_beams=jnp.int32(nb), horizon=jnp.int32(nh), n_f=jnp.int32(nf),
                 look_first=jnp.asarray(looks_first(cfg, scene)),
-                look_evidence=jnp.asarray(cfg.look_first_seen == "evidence"), active=jnp.ones((), bool))
+                look_evidence=jnp.asarray(cfg.look_first_seen == "evidence"),
+                seen_moves=jnp.asarray(tests_seen(cfg, scene)), margin=jnp.float32(0.5 * scene.ground_clearance),
+                active=jnp.ones((), bool))
     map0 = init_map(cfg.surface_capacity, CAMERA_HISTORY, cfg.n_proxies, scene.scene_box,
                     points_per_view=cfg.points_per_view, seed=seed)
     agent = Agent(gaussians=Gaussians.from_proxies(proxies, np.full(len(proxies), 0.5, np.float32), radii=radii),
@@ -441,7 +458,7 @@ def _setup(scene: Scene, cfg: ExploreConfig, policy: str, seed: int, start: int 
                   flown=jnp.asarray(empty_moves(FLOWN_MEMORY)), n_flown=jnp.int32(0),
                   queue=jnp.zeros(nh if planning else 1, jnp.int32), queue_gain=jnp.zeros(nh if planning else 1),
                   queue_len=jnp.int32(0), queue_pos=jnp.int32(0), pending=pose, moving=jnp.zeros((), bool),
-                  move=jnp.zeros((2, 3), jnp.float32))
+                  move=jnp.zeros((2, 3), jnp.float32), views=ViewMemory.empty(cam_plan.height, cam_plan.width))
     tracker = CoverageTracker.for_scene(scene, n=cfg.n_samples, seed=seed)
     return _Setup(scene=scene, policy=policy, seed=seed, start=k_start, cfg=cfg, preset=preset,
                   checkpoint=checkpoint, statics=statics, task=task, agent=agent, cam_sensor=cam_sensor,
@@ -453,6 +470,13 @@ def looks_first(cfg: ExploreConfig, scene: Scene) -> bool:
     "indoor" = the drone in indoor scenes; the wheeled robot's level camera can never look at the space above
     and below it, so only "always" turns the rule on for it)."""
     return cfg.look_first == "always" or (cfg.look_first == "indoor" and scene.kind == "indoor"
+                                          and cfg.agent == "drone")
+
+
+def tests_seen(cfg: ExploreConfig, scene: Scene) -> bool:
+    """Whether the agent of an episode translates only through space its depth images saw (``seen_moves``:
+    "indoor" = the drone in indoor scenes, as `looks_first`)."""
+    return cfg.seen_moves == "always" or (cfg.seen_moves == "indoor" and scene.kind == "indoor"
                                           and cfg.agent == "drone")
 
 

@@ -5,9 +5,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from magijax.actions import (DRONE_ACTIONS, DronePose, drone_grid, empty_moves, legal_moves,
-                             scene_action_space, segment_blocked, wheeled)
-from magijax.camera import c2w_from_angles
+from magijax.actions import (DRONE_ACTIONS, SEEN_FREE, SEEN_NONE, SEEN_SHADOW, DronePose, ViewMemory, drone_grid,
+                             empty_moves, legal_moves, moves_unseen, scene_action_space, seen_points,
+                             segment_blocked, wheeled)
+from magijax.camera import NEAR, Camera, c2w_from_angles
 
 
 class _G:  # only means and opacity are read by the collision test
@@ -238,3 +239,114 @@ def test_obstacle_points_block_like_occupied_gaussians_by_float64_distances():
     want = valid_few.copy()
     want[b] = False
     np.testing.assert_array_equal(legal_moves(SPACE, s, none, r, refused=refused, obstacles=few)[1], want)
+
+
+def _reach64(depth, max_range, pool):
+    """float64 reference of `ViewMemory.remember`'s free depth: pixels without a hit read the range, cells of
+    pool x pool pixels (edge-padded) take their least depth, then each cell the least of it and its 8
+    neighbours (edge-clamped)."""
+    d = np.where(depth > 0, depth, max_range).astype(np.float64)
+    h, w = -(-d.shape[0] // pool), -(-d.shape[1] // pool)
+    d = np.pad(d, ((0, h * pool - d.shape[0]), (0, w * pool - d.shape[1])), mode="edge")
+    d = d.reshape(h, pool, w, pool).min(axis=(1, 3))
+    out = np.empty_like(d)
+    for i in range(h):
+        for j in range(w):
+            out[i, j] = d[max(i - 1, 0):i + 2, max(j - 1, 0):j + 2].min()
+    return out
+
+
+def _seen64(cam, views, points, margin, max_range, pool):
+    """float64 reference of `seen_points`: (class per point, ambiguous per point: within 1e-3 of a pixel edge
+    or of the free-depth test, where float32 may decide otherwise)."""
+    free = np.zeros(len(points), bool)
+    inside_any = np.zeros(len(points), bool)
+    ambiguous = np.zeros(len(points), bool)
+    for c2w, depth in views:
+        c2w = np.asarray(c2w, np.float64)
+        reach = _reach64(depth, max_range, pool)
+        xyz = (points - c2w[:3, 3]) @ c2w[:3, :3]
+        z = xyz[:, 2]
+        zs = np.where(z > 1e-9, z, 1e-9)
+        u, v = cam.fx * xyz[:, 0] / zs + cam.cx, cam.fy * xyz[:, 1] / zs + cam.cy
+        inside = (z > NEAR) & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+        row = np.clip(np.floor(v), 0, cam.height - 1).astype(int) // pool
+        col = np.clip(np.floor(u), 0, cam.width - 1).astype(int) // pool
+        gap = reach[row, col] - margin - z
+        free |= inside & (gap > 0)
+        inside_any |= inside
+        edge = lambda x: np.abs(x - np.round(x)) < 1e-3  # noqa: E731
+        ambiguous |= (z > 0) & (edge(u) | edge(v) | (inside & (np.abs(gap) < 1e-3)) | (np.abs(z - NEAR) < 1e-3))
+    return np.where(free, SEEN_FREE, np.where(inside_any, SEEN_SHADOW, SEEN_NONE)), ambiguous
+
+
+@pytest.mark.parametrize("height, width, pool", [(24, 40, 1), (160, 96, 3)])
+def test_seen_points_match_a_float64_per_pixel_reference(height, width, pool):
+    """Every point's class against the kept views (random poses and depth images with holes, pooled for a
+    tall image) equals a float64 per-pixel reference; a ring of 6 slots keeps only the last 6 of 9 views."""
+    rng = np.random.default_rng(0)
+    cam = Camera.from_fov(height, width, 60.0)
+    mem = ViewMemory.empty(height, width, capacity=6)
+    assert mem.pool == pool and mem.reach.shape == (6, -(-height // pool), -(-width // pool))
+    views = []
+    for _ in range(9):
+        c2w = np.asarray(c2w_from_angles(rng.uniform(-2, 2, 3), rng.uniform(-30, 30), rng.uniform(-180, 180)))
+        v, u = np.mgrid[0:height, 0:width] / 8.0  # a smooth surface, with holes (no hit) in blocks of pixels
+        depth = 3.0 + 4.0 * (1.0 + np.sin(u + rng.uniform(0, 6)) * np.cos(v + rng.uniform(0, 6)))
+        depth = (depth * (rng.uniform(size=(height // 8 + 1, width // 8 + 1)) > 0.3)[v.astype(int), u.astype(int)])
+        depth = depth.astype(np.float32)
+        views.append((c2w, depth))
+        mem = mem.remember(c2w, depth, 15.0)
+    assert int(mem.count) == 9
+    points = rng.uniform(-12, 12, (4000, 3))
+    got = np.asarray(seen_points(cam, mem, points, 0.3))
+    want, ambiguous = _seen64(cam, views[-6:], points, 0.3, 15.0, pool)
+    assert ambiguous.mean() < 0.02, ambiguous.mean()
+    np.testing.assert_array_equal(got[~ambiguous], want[~ambiguous])
+    assert min(np.sum(want == k) for k in (SEEN_FREE, SEEN_SHADOW, SEEN_NONE)) > 100  # every class occurs
+    # with all 9 views the answer differs: the ring dropped the first three
+    assert np.any(_seen64(cam, views, points, 0.3, 15.0, pool)[0][~ambiguous] != got[~ambiguous])
+    # no view kept: nothing seen
+    assert np.all(np.asarray(seen_points(cam, ViewMemory.empty(height, width, 6), points, 0.3)) == SEEN_NONE)
+
+
+def test_moves_unseen_stop_moves_into_the_shadow_of_a_wall():
+    """One view from x = -2 looking along +x at a wall in the plane x = 4 (z-depth 6 at every pixel). From
+    x = 2 the move +x (to x = 6, through the wall) goes into its shadow and is stopped; -x (to x = -2, the
+    camera centre, and the margin behind it) ends in space no view had inside, stopped only when unseen
+    space blocks; every move's verdict equals the float64 reference at the same sample points; rotations
+    and flown moves are never stopped."""
+    cam = Camera.from_fov(49, 85, 60.0)
+    viewer = SPACE.state((1, 1, 0, 2, 0))  # x = -2, y = -2, z = 1, level, azimuth 0: looking along +x
+    c2w = np.asarray(SPACE.c2w(viewer), np.float64)
+    np.testing.assert_allclose(c2w[:3, 2], [1.0, 0.0, 0.0], atol=1e-6)
+    mem = ViewMemory.empty(49, 85).remember(c2w, np.full((49, 85), 6.0, np.float32), 30.0)
+    s = SPACE.state((2, 1, 0, 2, 0))  # x = 2
+    margin, k = 0.25, 32
+    p0 = np.asarray(SPACE.position(s), np.float64)
+    nxt, _ = SPACE.successors(s)
+    p1 = np.asarray(SPACE.position(nxt), np.float64)
+    for unseen_blocks in (False, True):
+        got = np.asarray(moves_unseen(SPACE, s, mem, cam, margin, unseen_blocks, samples=k))
+        want = np.zeros(len(p1), bool)
+        for a in range(len(p1)):
+            d = p1[a] - p0
+            length = np.linalg.norm(d)
+            if length == 0:
+                continue
+            pts = p0 + (np.arange(1, k + 1) / k * (length + margin))[:, None] * d / length
+            cls, amb = _seen64(cam, [(c2w, np.full((49, 85), 6.0))], pts, margin, 30.0, 1)
+            assert not amb.any()
+            want[a] = np.any((cls == SEEN_SHADOW) | (unseen_blocks & (cls == SEEN_NONE)))
+        np.testing.assert_array_equal(got, want)
+        assert got[0] and got[1] == unseen_blocks and not got[6:].any()
+    # the +x move through the wall, flown before (say the wall was a door), is not stopped
+    flown = empty_moves(2)
+    flown[0] = [p1[0], p0]
+    assert not bool(moves_unseen(SPACE, s, mem, cam, margin, True, flown=flown)[0])
+    # a shorter reach of the view (a surface at z-depth 3, between the camera and x = 2) puts the whole +x
+    # move in shadow, and a view with no hit (depth 0 = the range) frees it
+    near = ViewMemory.empty(49, 85).remember(c2w, np.full((49, 85), 3.0, np.float32), 30.0)
+    assert bool(moves_unseen(SPACE, s, near, cam, margin, False)[0])
+    open_ = ViewMemory.empty(49, 85).remember(c2w, np.zeros((49, 85), np.float32), 30.0)
+    assert not bool(moves_unseen(SPACE, s, open_, cam, margin, False)[0])

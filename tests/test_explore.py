@@ -10,13 +10,14 @@ from conftest import moves_clear_of, write_mesh
 from magijax.actions import drone_grid
 from magijax.cli import main
 from magijax.config import resolve
-from magijax.explore import compiled_programs, explore, explore_batch, looks_first, safety_radius
+from magijax.explore import (compiled_programs, explore, explore_batch, looks_first, safety_radius, tests_seen,
+                             unseen_stop)
 from magijax.gaussians import Gaussians
 from magijax.metrics import CoverageTracker, surface_samples
 from magijax.policies import frontier_action, occupied_along, random_action
 from magijax.report import METRICS_KEYS
 from magijax.scene import load_scene
-from magijax.sensor import segment_hits_mesh
+from magijax.sensor import DEFAULT_MAX_RANGE_FRACTION, capture_depth, segment_hits_mesh
 
 
 @pytest.fixture(scope="module")
@@ -192,6 +193,40 @@ def test_random_policy_takes_no_move_the_model_along_it_stops():
     taken = [int(a) for a in ep.actions]
     assert all(a < 0 or not stop[a] for a, stop in zip(taken, log)), (taken, log)
     assert sum(stop.sum() for stop in log) > 0 and any(0 <= a < 6 for a in taken)
+
+
+def test_random_policy_takes_no_move_into_the_shadow_of_what_it_saw():
+    """With ``seen_moves`` the agent keeps every real view's depth image (its free depth equals the true
+    mesh's depth at the view's pose, cast again on the host, with no hit read as the range), and the random
+    policy never takes a move `unseen_stop` stops, recomputed at every step from the views and flown moves
+    it decided with (``look_first`` off: only the shadow stops). The same episode without the rule, in the
+    same batch, takes moves the rule would have stopped."""
+    scene = load_scene("castle_60m")
+    log = {0: [], 1: []}
+
+    def probe(t, setups, agents, tasks):
+        for lane in (0, 1):
+            a = jax.device_get(jax.tree_util.tree_map(lambda x: x[lane], agents))
+            task = jax.device_get(jax.tree_util.tree_map(lambda x: x[lane], tasks))
+            st = setups[lane].statics
+            assert int(a.views.count) == t + 1 and a.views.pool == 1
+            depth = capture_depth(scene, st.cam, np.asarray(a.views.c2w[t])).astype(np.float64)
+            d = np.pad(np.where(depth > 0, depth, DEFAULT_MAX_RANGE_FRACTION * scene.scale), 1, mode="edge")
+            h, w = depth.shape
+            want = np.min([d[i:i + h, j:j + w] for i in range(3) for j in range(3)], axis=0)
+            np.testing.assert_allclose(np.asarray(a.views.reach[t]), want, rtol=1e-6)
+            log[lane].append(np.asarray(unseen_stop(st, a, task.replace(seen_moves=np.bool_(True)))))
+
+    eps = explore_batch([dict(scene=scene, policy="random", seed=0, seen_moves=v, look_first="never")
+                         for v in ("always", "never")], 10, "tiny", probe=probe)
+    stopped = [[t for t, (a, stop) in enumerate(zip(ep.actions, log[lane])) if a >= 0 and stop[a]]
+               for lane, ep in enumerate(eps)]
+    assert stopped[0] == [] and stopped[1], stopped
+    assert any(0 <= a < 6 for a in eps[0].actions)
+    assert tests_seen(resolve("tiny", seen_moves="indoor"), load_scene("vizdoom_my_way_home"))
+    assert not tests_seen(resolve("tiny", seen_moves="indoor"), scene)
+    assert tests_seen(resolve("tiny", seen_moves="always"), scene)
+    assert not tests_seen(resolve("tiny", seen_moves="indoor", agent="wheeled"), load_scene("vizdoom_my_way_home"))
 
 
 def test_cli_episode_outputs_and_coverage_from_reconstruction(tmp_path):
