@@ -22,8 +22,8 @@ it stays in the camera box and does not bring the camera within ``safety_radius`
 Gaussian (opacity > 0.5) anywhere along its straight segment (`segment_blocked`), of a Gaussian marked
 ``blocking`` (space no view has seen, with "look before moving": `config.ExploreConfig.look_first`), or of an
 optional obstacle point (the map's surface buffer: `config.ExploreConfig.surface_obstacles`). The true mesh
-is never consulted here. `moves_unseen` tests a move against the depth images the agent kept
-(`ViewMemory`): whether its centreline crosses space they saw only behind a surface, or none had in view
+is never consulted here. `moves_in_shadow` tests a move against the depth images the agent kept
+(`ViewMemory`): whether its centreline crosses space they saw only behind a surface
 (`config.ExploreConfig.seen_moves`).
 """
 
@@ -506,7 +506,7 @@ SEEN_FREE, SEEN_SHADOW, SEEN_NONE = 0, 1, 2  # `seen_points`' classes
 
 @struct.dataclass
 class ViewMemory:
-    """The agent's last `VIEW_MEMORY` depth images, for `moves_unseen` (a ring: view i in slot i % V).
+    """The agent's last `VIEW_MEMORY` depth images, for `moves_in_shadow` (a ring: view i in slot i % V).
 
     Attributes:
       c2w: ``[V, 4, 4]`` poses of the kept views (zeros in empty slots).
@@ -561,16 +561,16 @@ def seen_points(cam, memory: ViewMemory, points, margin) -> jax.Array:
                      jnp.where(jnp.any(inside, 0), SEEN_SHADOW, SEEN_NONE)).astype(jnp.int32)
 
 
-SEEN_SAMPLES = 32  # points along each move at which `moves_unseen` asks the views
+SEEN_SAMPLES = 32  # points along each move at which `moves_in_shadow` asks the views
 
 
-def moves_unseen(space: ActionSpace, state, memory: ViewMemory, cam, margin, unseen_blocks, flown=None,
-                 samples: int = SEEN_SAMPLES) -> jax.Array:
+def moves_in_shadow(space: ActionSpace, state, memory: ViewMemory, cam, margin, flown=None,
+                    samples: int = SEEN_SAMPLES) -> jax.Array:
     """``[A]`` bool: the translations of one pose through space the kept views saw only behind a surface
-    (`SEEN_SHADOW`), and with ``unseen_blocks`` (a bool, run-time) also through space no view had inside
-    its image (`SEEN_NONE`). Asked at ``samples`` points evenly along the simulator's test of the move
-    (`sensor.segment_hits_mesh`: its straight centreline, to its length plus the body margin ``margin``),
-    the start not included. Rotations and flown moves (``flown: [M, 2, 3]``, `known_move`) are never stopped."""
+    (`SEEN_SHADOW` at some point), asked at ``samples`` points evenly along the simulator's test of the move
+    (`sensor.segment_hits_mesh`: its straight centreline, to its length plus the body margin ``margin``), the
+    start not included. Space no view had inside its image does not stop a move. Rotations and flown moves
+    (``flown: [M, 2, 3]``, `known_move`) are never stopped."""
     nxt, _ = space.successors(state)
     p0, p1 = space.position(state), space.position(nxt)  # [3], [A, 3]
     d = p1 - p0
@@ -580,8 +580,7 @@ def moves_unseen(space: ActionSpace, state, memory: ViewMemory, cam, margin, uns
     s = frac[:, None] * (length + jnp.asarray(margin, jnp.float32))[None, :]  # [K, A]
     points = p0 + s[..., None] * unit  # [K, A, 3]
     cls = seen_points(cam, memory, points.reshape(-1, 3), margin).reshape(samples, -1)
-    bad = (cls == SEEN_SHADOW) | (jnp.asarray(unseen_blocks, bool) & (cls == SEEN_NONE))
-    stop = jnp.any(bad, axis=0) & (length > 0)
+    stop = jnp.any(cls == SEEN_SHADOW, axis=0) & (length > 0)
     if flown is not None:
         stop = stop & ~known_move(p0, p1, jnp.asarray(flown, jnp.float32))
     return stop

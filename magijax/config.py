@@ -84,11 +84,10 @@ class ExploreConfig:
     look_first_seen: str = _f("evidence", "what look_first counts as looked at: a proxy inside some view's frustum, "
                               "or one with carving evidence (carved free or seen as surface: space seen only "
                               "behind a surface then blocks too)", choices=("frustum", "evidence"))
-    seen_moves: str = _f("never", "translate only through space the agent's past depth images saw: never through "
-                         "space they had only behind a surface, and where look_first applies nor through space "
-                         "none had in its image (tested along the simulator's test of the move, at pixel "
-                         "resolution; flown moves excepted): for the drone in indoor scenes, always or never "
-                         "(authors: never)", choices=("indoor", "always", "never"))
+    seen_moves: str = _f("never", "no translation through space the agent's past depth images saw only behind a "
+                         "surface (tested at pixel resolution along the simulator's test of the move: its "
+                         "centreline to its length plus the body margin; flown moves excepted): for the drone in "
+                         "indoor scenes, always or never (authors: never)", choices=("indoor", "always", "never"))
     agent: str = _f("drone", "action space: the drone pose grid, or the wheeled robot (forward / turn +-10 deg, "
                     "camera 1.25 m above the floor below the start)", choices=("drone", "wheeled"))
     wheel_forward: float = _f(0.065, "wheeled robot: forward step, metres (the paper's 6.5 cm)")
@@ -255,6 +254,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         flags = [f"--{f.name.replace('_', '-')}", *f.metadata["aliases"]]
         choices = f.metadata["choices"]
         help_ = f.metadata["help"] + (f" ({', '.join(map(str, choices))})" if choices else "")
+        help_ = help_.replace("%", "%%")  # argparse formats help texts with %: "1.5 % of S" broke --help
         group.add_argument(*flags, dest=f.name, default=None, type=_parser_of(hints[f.name]), help=help_,
                            metavar=f.name.upper())
 

@@ -10,7 +10,7 @@ Each step t = 0 .. steps:
 4. (t < steps) choose the next move with the policy: the beam-search policies run the planning step
    (`policies.make_plan_step`: imagined-map refresh -> Gaussian opacities -> beam search) when their N_f
    planned moves are used up and execute its first N_f moves; with ``seen_moves`` no first move goes through
-   space the kept depth images saw only behind a surface (`unseen_stop`);
+   space the kept depth images saw only behind a surface (`shadow_stop`);
 5. execute it. The simulator refuses a move whose segment meets the true mesh (`sensor.segment_hits_mesh`,
    with a margin of half the ground clearance): the agent stays, the step still counts, the refusal is
    counted, and a beam-search policy replans at once. Refused moves are invalid for every policy from then
@@ -42,7 +42,7 @@ import numpy as np
 from flax import struct
 
 from . import imagine
-from .actions import NO_ACTION, ViewMemory, empty_moves, known_move, moves_unseen, scene_action_space
+from .actions import NO_ACTION, ViewMemory, empty_moves, known_move, moves_in_shadow, scene_action_space
 from .camera import Camera, angles_from_c2w
 from .config import ExploreConfig, resolve, rules_name
 from .gaussians import Gaussians, radii_from_knn, sample_proxies
@@ -254,12 +254,10 @@ def blocking(agent: Agent, task: Task) -> jax.Array:
     return task.look_first & ((m.seen_at == 0) | (task.look_evidence & unknown))
 
 
-def unseen_stop(st: _Statics, agent: Agent, task: Task) -> jax.Array:
-    """``[A]`` bool: the moves of the current pose the ``seen_moves`` rule stops (`actions.moves_unseen` on the
-    agent's kept views: through space they saw only behind a surface, and with ``task.look_first`` through
-    space none had in its image); none when the rule is off."""
-    stop = moves_unseen(task.space, agent.pose, agent.views, st.cam, task.margin, task.look_first, agent.flown)
-    return task.seen_moves & stop
+def shadow_stop(st: _Statics, agent: Agent, task: Task) -> jax.Array:
+    """``[A]`` bool: the moves of the current pose the ``seen_moves`` rule stops (`actions.moves_in_shadow` on
+    the agent's kept views: through space they saw only behind a surface); none when the rule is off."""
+    return task.seen_moves & moves_in_shadow(task.space, agent.pose, agent.views, st.cam, task.margin, agent.flown)
 
 
 def plan(st: _Statics, agent: Agent, task: Task, key):
@@ -269,7 +267,7 @@ def plan(st: _Statics, agent: Agent, task: Task, key):
                            safety_radius=task.safety, max_beams=st.max_beams, max_horizon=st.max_horizon,
                            mode=st.mode, view_axis=st.view_axis)
     state = PlanState.create(config, agent.gaussians, agent.pose, n_beams=task.n_beams, horizon=task.horizon,
-                             first_ok=~unseen_stop(st, agent, task), refused=agent.refused, flown=agent.flown,
+                             first_ok=~shadow_stop(st, agent, task), refused=agent.refused, flown=agent.flown,
                              blocking=blocking(agent, task))
     state, belief, p = make_plan_step(config, st.rules)(state, agent.belief, key)
     return agent.replace(gaussians=state.gaussians, belief=belief), p
@@ -297,7 +295,7 @@ def _decide(st: _Statics, agent: Agent, task: Task):
     agent = agent.replace(gaussians=g, belief=belief)
     obstacles = imagine.surface_obstacles(st.rules, belief.map)  # the search's obstacle points, for every policy
     stop = occupied_along(st.rules, task.space, agent.pose, belief, agent.flown)  # and its test along the moves
-    stop = unseen_stop(st, agent, task) if stop is None else stop | unseen_stop(st, agent, task)
+    stop = shadow_stop(st, agent, task) if stop is None else stop | shadow_stop(st, agent, task)
     allowed = ~stop
     if st.kind == "random":
         a = random_action(task.space, agent.pose, g, task.safety, k_act, allowed=allowed, refused=agent.refused,
@@ -447,7 +445,7 @@ def _setup(scene: Scene, cfg: ExploreConfig, policy: str, seed: int, start: int 
                 n_beams=jnp.int32(nb), horizon=jnp.int32(nh), n_f=jnp.int32(nf),
                 look_first=jnp.asarray(looks_first(cfg, scene)),
                 look_evidence=jnp.asarray(cfg.look_first_seen == "evidence"),
-                seen_moves=jnp.asarray(tests_seen(cfg, scene)), margin=jnp.float32(0.5 * scene.ground_clearance),
+                seen_moves=jnp.asarray(avoids_shadow(cfg, scene)), margin=jnp.float32(0.5 * scene.ground_clearance),
                 active=jnp.ones((), bool))
     map0 = init_map(cfg.surface_capacity, CAMERA_HISTORY, cfg.n_proxies, scene.scene_box,
                     points_per_view=cfg.points_per_view, seed=seed)
@@ -473,8 +471,8 @@ def looks_first(cfg: ExploreConfig, scene: Scene) -> bool:
                                           and cfg.agent == "drone")
 
 
-def tests_seen(cfg: ExploreConfig, scene: Scene) -> bool:
-    """Whether the agent of an episode translates only through space its depth images saw (``seen_moves``:
+def avoids_shadow(cfg: ExploreConfig, scene: Scene) -> bool:
+    """Whether the agent of an episode avoids the shadow of what its depth images saw (``seen_moves``:
     "indoor" = the drone in indoor scenes, as `looks_first`)."""
     return cfg.seen_moves == "always" or (cfg.seen_moves == "indoor" and scene.kind == "indoor"
                                           and cfg.agent == "drone")

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from magijax.actions import (DRONE_ACTIONS, SEEN_FREE, SEEN_NONE, SEEN_SHADOW, DronePose, ViewMemory, drone_grid,
-                             empty_moves, legal_moves, moves_unseen, scene_action_space, seen_points,
+                             empty_moves, legal_moves, moves_in_shadow, scene_action_space, seen_points,
                              segment_blocked, wheeled)
 from magijax.camera import NEAR, Camera, c2w_from_angles
 
@@ -310,12 +310,12 @@ def test_seen_points_match_a_float64_per_pixel_reference(height, width, pool):
     assert np.all(np.asarray(seen_points(cam, ViewMemory.empty(height, width, 6), points, 0.3)) == SEEN_NONE)
 
 
-def test_moves_unseen_stop_moves_into_the_shadow_of_a_wall():
+def test_moves_in_shadow_stop_moves_behind_a_wall():
     """One view from x = -2 looking along +x at a wall in the plane x = 4 (z-depth 6 at every pixel). From
     x = 2 the move +x (to x = 6, through the wall) goes into its shadow and is stopped; -x (to x = -2, the
-    camera centre, and the margin behind it) ends in space no view had inside, stopped only when unseen
-    space blocks; every move's verdict equals the float64 reference at the same sample points; rotations
-    and flown moves are never stopped."""
+    camera centre, and the margin behind it) ends in space no view had inside, which does not stop it;
+    every move's verdict equals the float64 reference at the same sample points; rotations and flown moves
+    are never stopped."""
     cam = Camera.from_fov(49, 85, 60.0)
     viewer = SPACE.state((1, 1, 0, 2, 0))  # x = -2, y = -2, z = 1, level, azimuth 0: looking along +x
     c2w = np.asarray(SPACE.c2w(viewer), np.float64)
@@ -326,27 +326,27 @@ def test_moves_unseen_stop_moves_into_the_shadow_of_a_wall():
     p0 = np.asarray(SPACE.position(s), np.float64)
     nxt, _ = SPACE.successors(s)
     p1 = np.asarray(SPACE.position(nxt), np.float64)
-    for unseen_blocks in (False, True):
-        got = np.asarray(moves_unseen(SPACE, s, mem, cam, margin, unseen_blocks, samples=k))
-        want = np.zeros(len(p1), bool)
-        for a in range(len(p1)):
-            d = p1[a] - p0
-            length = np.linalg.norm(d)
-            if length == 0:
-                continue
-            pts = p0 + (np.arange(1, k + 1) / k * (length + margin))[:, None] * d / length
-            cls, amb = _seen64(cam, [(c2w, np.full((49, 85), 6.0))], pts, margin, 30.0, 1)
-            assert not amb.any()
-            want[a] = np.any((cls == SEEN_SHADOW) | (unseen_blocks & (cls == SEEN_NONE)))
-        np.testing.assert_array_equal(got, want)
-        assert got[0] and got[1] == unseen_blocks and not got[6:].any()
+    got = np.asarray(moves_in_shadow(SPACE, s, mem, cam, margin, samples=k))
+    want = np.zeros(len(p1), bool)
+    unseen = np.zeros(len(p1), bool)
+    for a in range(len(p1)):
+        d = p1[a] - p0
+        length = np.linalg.norm(d)
+        if length == 0:
+            continue
+        pts = p0 + (np.arange(1, k + 1) / k * (length + margin))[:, None] * d / length
+        cls, amb = _seen64(cam, [(c2w, np.full((49, 85), 6.0))], pts, margin, 30.0, 1)
+        assert not amb.any()
+        want[a], unseen[a] = np.any(cls == SEEN_SHADOW), np.any(cls == SEEN_NONE)
+    np.testing.assert_array_equal(got, want)
+    assert got[0] and not got[1] and unseen[1] and not got[6:].any()
     # the +x move through the wall, flown before (say the wall was a door), is not stopped
     flown = empty_moves(2)
     flown[0] = [p1[0], p0]
-    assert not bool(moves_unseen(SPACE, s, mem, cam, margin, True, flown=flown)[0])
+    assert not bool(moves_in_shadow(SPACE, s, mem, cam, margin, flown=flown)[0])
     # a shorter reach of the view (a surface at z-depth 3, between the camera and x = 2) puts the whole +x
     # move in shadow, and a view with no hit (depth 0 = the range) frees it
     near = ViewMemory.empty(49, 85).remember(c2w, np.full((49, 85), 3.0, np.float32), 30.0)
-    assert bool(moves_unseen(SPACE, s, near, cam, margin, False)[0])
+    assert bool(moves_in_shadow(SPACE, s, near, cam, margin)[0])
     open_ = ViewMemory.empty(49, 85).remember(c2w, np.zeros((49, 85), np.float32), 30.0)
-    assert not bool(moves_unseen(SPACE, s, open_, cam, margin, False)[0])
+    assert not bool(moves_in_shadow(SPACE, s, open_, cam, margin)[0])

@@ -13,6 +13,20 @@ def test_scenes_lists_bundled(capsys):
     assert "indoor" in row and " 304 " in row
 
 
+def test_help_lists_every_setting(capsys):
+    """``--help`` prints every ExploreConfig flag (a help text with a bare % once made argparse raise)."""
+    import pytest
+
+    from magijax.config import field_names
+
+    with pytest.raises(SystemExit) as exit_:
+        main(["explore", "--help"])
+    assert exit_.value.code == 0
+    out = capsys.readouterr().out
+    assert all(f"--{name.replace('_', '-')}" in out for name in field_names())
+    assert "1.5 % of S" in " ".join(out.split())
+
+
 def test_capture_writes_outputs_consistent_with_metrics(tmp_path, castle):
     out = tmp_path / "cap"
     assert main(["capture", "--scene", "castle_60m", "--height", "24", "--width", "40", "--samples", "5000",

@@ -10,8 +10,8 @@ from conftest import moves_clear_of, write_mesh
 from magijax.actions import drone_grid
 from magijax.cli import main
 from magijax.config import resolve
-from magijax.explore import (compiled_programs, explore, explore_batch, looks_first, safety_radius, tests_seen,
-                             unseen_stop)
+from magijax.explore import (compiled_programs, explore, explore_batch, looks_first, safety_radius, avoids_shadow,
+                             shadow_stop)
 from magijax.gaussians import Gaussians
 from magijax.metrics import CoverageTracker, surface_samples
 from magijax.policies import frontier_action, occupied_along, random_action
@@ -198,9 +198,9 @@ def test_random_policy_takes_no_move_the_model_along_it_stops():
 def test_random_policy_takes_no_move_into_the_shadow_of_what_it_saw():
     """With ``seen_moves`` the agent keeps every real view's depth image (its free depth equals the true
     mesh's depth at the view's pose, cast again on the host, with no hit read as the range), and the random
-    policy never takes a move `unseen_stop` stops, recomputed at every step from the views and flown moves
-    it decided with (``look_first`` off: only the shadow stops). The same episode without the rule, in the
-    same batch, takes moves the rule would have stopped."""
+    policy never takes a move `shadow_stop` stops, recomputed at every step from the views and flown moves
+    it decided with. The same episode without the rule, in the same batch, takes moves the rule would have
+    stopped."""
     scene = load_scene("castle_60m")
     log = {0: [], 1: []}
 
@@ -215,7 +215,7 @@ def test_random_policy_takes_no_move_into_the_shadow_of_what_it_saw():
             h, w = depth.shape
             want = np.min([d[i:i + h, j:j + w] for i in range(3) for j in range(3)], axis=0)
             np.testing.assert_allclose(np.asarray(a.views.reach[t]), want, rtol=1e-6)
-            log[lane].append(np.asarray(unseen_stop(st, a, task.replace(seen_moves=np.bool_(True)))))
+            log[lane].append(np.asarray(shadow_stop(st, a, task.replace(seen_moves=np.bool_(True)))))
 
     eps = explore_batch([dict(scene=scene, policy="random", seed=0, seen_moves=v, look_first="never")
                          for v in ("always", "never")], 10, "tiny", probe=probe)
@@ -223,10 +223,10 @@ def test_random_policy_takes_no_move_into_the_shadow_of_what_it_saw():
                for lane, ep in enumerate(eps)]
     assert stopped[0] == [] and stopped[1], stopped
     assert any(0 <= a < 6 for a in eps[0].actions)
-    assert tests_seen(resolve("tiny", seen_moves="indoor"), load_scene("vizdoom_my_way_home"))
-    assert not tests_seen(resolve("tiny", seen_moves="indoor"), scene)
-    assert tests_seen(resolve("tiny", seen_moves="always"), scene)
-    assert not tests_seen(resolve("tiny", seen_moves="indoor", agent="wheeled"), load_scene("vizdoom_my_way_home"))
+    assert avoids_shadow(resolve("tiny", seen_moves="indoor"), load_scene("vizdoom_my_way_home"))
+    assert not avoids_shadow(resolve("tiny", seen_moves="indoor"), scene)
+    assert avoids_shadow(resolve("tiny", seen_moves="always"), scene)
+    assert not avoids_shadow(resolve("tiny", seen_moves="indoor", agent="wheeled"), load_scene("vizdoom_my_way_home"))
 
 
 def test_cli_episode_outputs_and_coverage_from_reconstruction(tmp_path):
