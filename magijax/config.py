@@ -84,7 +84,7 @@ class ExploreConfig:
     look_first_seen: str = _f("evidence", "what look_first counts as looked at: a proxy inside some view's frustum, "
                               "or one with carving evidence (carved free or seen as surface: space seen only "
                               "behind a surface then blocks too)", choices=("frustum", "evidence"))
-    seen_moves: str = _f("never", "no translation through space the agent's past depth images saw only behind a "
+    seen_moves: str = _f("indoor", "no translation through space the agent's past depth images saw only behind a "
                          "surface (tested at pixel resolution along the simulator's test of the move: its "
                          "centreline to its length plus the body margin; flown moves excepted): for the drone in "
                          "indoor scenes, always or never (authors: never)", choices=("indoor", "always", "never"))
