@@ -41,7 +41,7 @@ never looks along), per policy, with the refused ones among them.
     python experiments/refusals.py --episodes DIR --seen-free 48 --out F.json   # what the depth images saw
 
 ``--seen-free K`` (with ``--episodes``) asks of every translation what the agent's depth images (those of the
-planning camera, the ones `ExploreConfig.seen_moves` keeps, at every pose up to the decision, cast again on the
+planning camera, the ones `ExploreConfig.avoid_shadow` keeps, at every pose up to the decision, cast again on the
 true mesh; ``--seen-camera sensor`` for the sensor's) had seen along it, at K points evenly along the
 simulator's test (the move's centreline, to its length plus the body margin), by `actions.seen_points`: a
 point is seen free when some earlier view has it inside its image, in front of the depth of its pixel and of
@@ -169,7 +169,7 @@ def seen_free(folders, samples: int, camera: str = "plan") -> dict:
             s = np.arange(1, samples + 1) / samples * (length + margin)
             pts = p0 + s[:, None] * (delta / length)
             cls = np.asarray(classes(cam, mem, jnp.int32(t), pts.astype(np.float32), margin))
-            kind = SEEN_CLASSES[int(cls.max())]
+            kind = "shadow" if np.any(cls == 1) else "unseen" if np.any(cls == 2) else "free"  # shadow first
             r["moves"][kind] += 1
             if ep["refused"][t]:
                 r["refused"][kind] += 1

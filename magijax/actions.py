@@ -24,7 +24,7 @@ Gaussian (opacity > 0.5) anywhere along its straight segment (`segment_blocked`)
 optional obstacle point (the map's surface buffer: `config.ExploreConfig.surface_obstacles`). The true mesh
 is never consulted here. `moves_in_shadow` tests a move against the depth images the agent kept
 (`ViewMemory`): whether its centreline crosses space they saw only behind a surface
-(`config.ExploreConfig.seen_moves`).
+(`config.ExploreConfig.avoid_shadow`).
 """
 
 from __future__ import annotations
@@ -566,8 +566,9 @@ SEEN_SAMPLES = 32  # points along each move at which `moves_in_shadow` asks the 
 
 def moves_in_shadow(space: ActionSpace, state, memory: ViewMemory, cam, margin, flown=None,
                     samples: int = SEEN_SAMPLES) -> jax.Array:
-    """``[A]`` bool: the translations of one pose through space the kept views saw only behind a surface
-    (`SEEN_SHADOW` at some point), asked at ``samples`` points evenly along the simulator's test of the move
+    """``[A]`` bool: the translations of one pose into shadow: space the kept views saw only behind a
+    surface, or less than ``margin`` in front of it (`SEEN_SHADOW` at some point; a move needs that band of
+    seen clearance). Asked at ``samples`` points evenly along the simulator's test of the move
     (`sensor.segment_hits_mesh`: its straight centreline, to its length plus the body margin ``margin``), the
     start not included. Space no view had inside its image does not stop a move. Rotations and flown moves
     (``flown: [M, 2, 3]``, `known_move`) are never stopped."""

@@ -84,10 +84,11 @@ class ExploreConfig:
     look_first_seen: str = _f("evidence", "what look_first counts as looked at: a proxy inside some view's frustum, "
                               "or one with carving evidence (carved free or seen as surface: space seen only "
                               "behind a surface then blocks too)", choices=("frustum", "evidence"))
-    seen_moves: str = _f("indoor", "no translation through space the agent's past depth images saw only behind a "
-                         "surface (tested at pixel resolution along the simulator's test of the move: its "
-                         "centreline to its length plus the body margin; flown moves excepted): for the drone in "
-                         "indoor scenes, always or never (authors: never)", choices=("indoor", "always", "never"))
+    avoid_shadow: str = _f("indoor", "no translation whose centreline (to its length plus the simulator's body "
+                           "margin) crosses shadow: space one of the agent's last 128 depth images had in view but "
+                           "none saw free, at least the margin in front of its surface (the next move of each "
+                           "decision; flown moves excepted): for the drone in indoor scenes, always or never "
+                           "(authors: never)", choices=("indoor", "always", "never"))
     agent: str = _f("drone", "action space: the drone pose grid, or the wheeled robot (forward / turn +-10 deg, "
                     "camera 1.25 m above the floor below the start)", choices=("drone", "wheeled"))
     wheel_forward: float = _f(0.065, "wheeled robot: forward step, metres (the paper's 6.5 cm)")
@@ -173,7 +174,7 @@ PRESETS = {
 # rule sets: the values of the rule fields (the default rules are ExploreConfig's own defaults); the authors'
 # rules are `imagine.AUTHORS` as ExploreConfig fields (there the surface Gaussians are a share of the buffer)
 AUTHORS_RULES = {**{k: v for k, v in AUTHORS.items() if k != "surface_gaussians"}, "surface_share": 0.0,
-                 "look_first": "never", "seen_moves": "never"}
+                 "look_first": "never", "avoid_shadow": "never"}
 RULES = {"default": {k: getattr(ExploreConfig(), k) for k in AUTHORS_RULES}, "authors": AUTHORS_RULES}
 
 

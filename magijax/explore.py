@@ -6,10 +6,10 @@ Each step t = 0 .. steps:
 2. back-project and update coverage (`metrics.CoverageTracker`) and the reconstruction;
 3. the imagined map takes the view (`imagine.observe`: the map's surface buffer, camera history and carving,
    and the novelty of the Gaussians observed from the visited pose); the agent keeps the view's depth image
-   (`actions.ViewMemory`, for ``seen_moves``);
+   (`actions.ViewMemory`, for ``avoid_shadow``);
 4. (t < steps) choose the next move with the policy: the beam-search policies run the planning step
    (`policies.make_plan_step`: imagined-map refresh -> Gaussian opacities -> beam search) when their N_f
-   planned moves are used up and execute its first N_f moves; with ``seen_moves`` no first move goes through
+   planned moves are used up and execute its first N_f moves; with ``avoid_shadow`` no first move goes through
    space the kept depth images saw only behind a surface (`shadow_stop`);
 5. execute it. The simulator refuses a move whose segment meets the true mesh (`sensor.segment_hits_mesh`,
    with a margin of half the ground clearance): the agent stays, the step still counts, the refusal is
@@ -150,7 +150,7 @@ class Agent:
     pending: Any          # the pose the last chosen move leads to (the simulator decides whether it is reached)
     moving: jax.Array     # bool: a move is pending (the last decision chose one)
     move: jax.Array       # [2, 3] its start and end positions
-    views: ViewMemory     # its last depth images (planning resolution), for the seen_moves test
+    views: ViewMemory     # its last depth images (planning resolution), for the avoid_shadow test
 
 
 @struct.dataclass
@@ -169,15 +169,15 @@ class Task:
     n_f: jax.Array        # N_f: planned moves executed before the next plan (greedy 1)
     look_first: jax.Array  # bool: the proxies no view has seen are obstacles (config look_first)
     look_evidence: jax.Array  # bool: with look_first, so are those with no carving evidence (look_first_seen)
-    seen_moves: jax.Array  # bool: no translation through space seen only behind a surface (config seen_moves)
-    margin: jax.Array     # the simulator's body margin (half the ground clearance)
+    avoid_shadow: jax.Array  # bool: no translation through space seen only behind a surface (config avoid_shadow)
+    body_margin: jax.Array  # the simulator's body margin (half the ground clearance)
     active: jax.Array     # False for the padding episodes of a batch (they compute nothing)
 
 
 # ExploreConfig fields that are run-time values of a batch (in `Task`) or host-only (the coverage samples):
 # episodes that differ only in these can share a lockstep batch
 RUN_TIME_FIELDS = ("n_beams", "horizon", "replan_every", "safety_radii", "safety_floor", "tolerance_radii",
-                   "n_samples", "wheel_forward", "look_first", "look_first_seen", "seen_moves")
+                   "n_samples", "wheel_forward", "look_first", "look_first_seen", "avoid_shadow")
 
 
 def safety_radius(cfg: ExploreConfig, scene: Scene, unit: float) -> float:
@@ -255,9 +255,10 @@ def blocking(agent: Agent, task: Task) -> jax.Array:
 
 
 def shadow_stop(st: _Statics, agent: Agent, task: Task) -> jax.Array:
-    """``[A]`` bool: the moves of the current pose the ``seen_moves`` rule stops (`actions.moves_in_shadow` on
+    """``[A]`` bool: the moves of the current pose the ``avoid_shadow`` rule stops (`actions.moves_in_shadow` on
     the agent's kept views: through space they saw only behind a surface); none when the rule is off."""
-    return task.seen_moves & moves_in_shadow(task.space, agent.pose, agent.views, st.cam, task.margin, agent.flown)
+    return task.avoid_shadow & moves_in_shadow(task.space, agent.pose, agent.views, st.cam, task.body_margin,
+                                               agent.flown)
 
 
 def plan(st: _Statics, agent: Agent, task: Task, key):
@@ -439,13 +440,14 @@ def _setup(scene: Scene, cfg: ExploreConfig, policy: str, seed: int, start: int 
     else:
         space = scene_action_space(scene)
         pose = space.state(scene.start_indices[k_start])
+    margin = 0.5 * float(scene.ground_clearance)  # the simulator's body margin (`sensor.segment_hits_mesh`)
     task = Task(space=space, d_th=jnp.float32(scene.scale / 2.0), tolerance=jnp.float32(cfg.tolerance_radii * unit),
                 safety=jnp.float32(safety_radius(cfg, scene, unit)),
                 max_range=jnp.float32(DEFAULT_MAX_RANGE_FRACTION * scene.scale), neighbours=jnp.asarray(neighbours),
                 n_beams=jnp.int32(nb), horizon=jnp.int32(nh), n_f=jnp.int32(nf),
                 look_first=jnp.asarray(looks_first(cfg, scene)),
                 look_evidence=jnp.asarray(cfg.look_first_seen == "evidence"),
-                seen_moves=jnp.asarray(avoids_shadow(cfg, scene)), margin=jnp.float32(0.5 * scene.ground_clearance),
+                avoid_shadow=jnp.asarray(avoids_shadow(cfg, scene)), body_margin=jnp.float32(margin),
                 active=jnp.ones((), bool))
     map0 = init_map(cfg.surface_capacity, CAMERA_HISTORY, cfg.n_proxies, scene.scene_box,
                     points_per_view=cfg.points_per_view, seed=seed)
@@ -460,7 +462,7 @@ def _setup(scene: Scene, cfg: ExploreConfig, policy: str, seed: int, start: int 
     tracker = CoverageTracker.for_scene(scene, n=cfg.n_samples, seed=seed)
     return _Setup(scene=scene, policy=policy, seed=seed, start=k_start, cfg=cfg, preset=preset,
                   checkpoint=checkpoint, statics=statics, task=task, agent=agent, cam_sensor=cam_sensor,
-                  margin=0.5 * scene.ground_clearance, tracker=tracker)
+                  margin=margin, tracker=tracker)
 
 
 def looks_first(cfg: ExploreConfig, scene: Scene) -> bool:
@@ -472,9 +474,9 @@ def looks_first(cfg: ExploreConfig, scene: Scene) -> bool:
 
 
 def avoids_shadow(cfg: ExploreConfig, scene: Scene) -> bool:
-    """Whether the agent of an episode avoids the shadow of what its depth images saw (``seen_moves``:
+    """Whether the agent of an episode avoids the shadow of what its depth images saw (``avoid_shadow``:
     "indoor" = the drone in indoor scenes, as `looks_first`)."""
-    return cfg.seen_moves == "always" or (cfg.seen_moves == "indoor" and scene.kind == "indoor"
+    return cfg.avoid_shadow == "always" or (cfg.avoid_shadow == "indoor" and scene.kind == "indoor"
                                           and cfg.agent == "drone")
 
 

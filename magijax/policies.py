@@ -12,7 +12,7 @@ Every policy first refreshes the imagined map (`imagine.refresh`), so all see th
 their moves against the same obstacles (`actions.legal_moves`: imagined-occupied Gaussians, with
 ``look_first`` the proxies no view has seen, with ``surface_obstacles`` the map's surface buffer; with
 ``along_moves`` no move through a point the learned model calls occupied, `occupied_along`; with
-``seen_moves`` none through space the agent's depth images saw only behind a surface, `explore.shadow_stop`). The
+``avoid_shadow`` none through space the agent's depth images saw only behind a surface, `explore.shadow_stop`). The
 beam-search policies' planning step (`make_plan_step`: refresh, then `planner` search) and `random_action` /
 `frontier_action` are pure JAX and run inside the episode's compiled programs.
 """

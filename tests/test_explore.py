@@ -195,38 +195,40 @@ def test_random_policy_takes_no_move_the_model_along_it_stops():
     assert sum(stop.sum() for stop in log) > 0 and any(0 <= a < 6 for a in taken)
 
 
-def test_random_policy_takes_no_move_into_the_shadow_of_what_it_saw():
-    """With ``seen_moves`` the agent keeps every real view's depth image (its free depth equals the true
-    mesh's depth at the view's pose, cast again on the host, with no hit read as the range), and the random
-    policy never takes a move `shadow_stop` stops, recomputed at every step from the views and flown moves
-    it decided with. The same episode without the rule, in the same batch, takes moves the rule would have
-    stopped."""
+def test_no_policy_takes_a_move_into_the_shadow_of_what_it_saw():
+    """With ``avoid_shadow`` the agent keeps every real view's depth image (its free depth equals the true
+    mesh's depth at the view's pose, cast again on the host, with no hit read as the range), and neither the
+    random policy nor greedy (the planning step's first move) takes a move `shadow_stop` stops, recomputed
+    at every step from the views and flown moves it decided with. The same episodes without the rule, in the
+    same call, take moves the rule would have stopped."""
     scene = load_scene("castle_60m")
-    log = {0: [], 1: []}
+    log = {}
 
     def probe(t, setups, agents, tasks):
-        for lane in (0, 1):
+        for lane, setup in enumerate(setups):
             a = jax.device_get(jax.tree_util.tree_map(lambda x: x[lane], agents))
             task = jax.device_get(jax.tree_util.tree_map(lambda x: x[lane], tasks))
-            st = setups[lane].statics
-            assert int(a.views.count) == t + 1 and a.views.pool == 1
-            depth = capture_depth(scene, st.cam, np.asarray(a.views.c2w[t])).astype(np.float64)
+            assert int(a.views.count) == t + 1 and a.views.pool == 1 and float(task.body_margin) == np.float32(setup.margin)
+            depth = capture_depth(scene, setup.statics.cam, np.asarray(a.views.c2w[t])).astype(np.float64)
             d = np.pad(np.where(depth > 0, depth, DEFAULT_MAX_RANGE_FRACTION * scene.scale), 1, mode="edge")
             h, w = depth.shape
             want = np.min([d[i:i + h, j:j + w] for i in range(3) for j in range(3)], axis=0)
             np.testing.assert_allclose(np.asarray(a.views.reach[t]), want, rtol=1e-6)
-            log[lane].append(np.asarray(shadow_stop(st, a, task.replace(seen_moves=np.bool_(True)))))
+            stop = shadow_stop(setup.statics, a, task.replace(avoid_shadow=np.bool_(True)))
+            log.setdefault((setup.policy, setup.cfg.avoid_shadow), []).append(np.asarray(stop))
 
-    eps = explore_batch([dict(scene=scene, policy="random", seed=0, seen_moves=v, look_first="never")
-                         for v in ("always", "never")], 10, "tiny", probe=probe)
-    stopped = [[t for t, (a, stop) in enumerate(zip(ep.actions, log[lane])) if a >= 0 and stop[a]]
-               for lane, ep in enumerate(eps)]
-    assert stopped[0] == [] and stopped[1], stopped
-    assert any(0 <= a < 6 for a in eps[0].actions)
-    assert avoids_shadow(resolve("tiny", seen_moves="indoor"), load_scene("vizdoom_my_way_home"))
-    assert not avoids_shadow(resolve("tiny", seen_moves="indoor"), scene)
-    assert avoids_shadow(resolve("tiny", seen_moves="always"), scene)
-    assert not avoids_shadow(resolve("tiny", seen_moves="indoor", agent="wheeled"), load_scene("vizdoom_my_way_home"))
+    specs = [dict(scene=scene, policy=p, seed=0, avoid_shadow=v, look_first="never")
+             for p in ("random", "greedy") for v in ("always", "never")]
+    eps = explore_batch(specs, 12, "tiny", probe=probe)
+    for spec, ep in zip(specs, eps):
+        stops = log[(spec["policy"], spec["avoid_shadow"])]
+        stopped = [t for t, (a, stop) in enumerate(zip(ep.actions, stops)) if a >= 0 and stop[a]]
+        assert (stopped == []) == (spec["avoid_shadow"] == "always"), (spec, stopped)
+        assert any(0 <= a < 6 for a in ep.actions)
+    assert avoids_shadow(resolve("tiny", avoid_shadow="indoor"), load_scene("vizdoom_my_way_home"))
+    assert not avoids_shadow(resolve("tiny", avoid_shadow="indoor"), scene)
+    assert avoids_shadow(resolve("tiny", avoid_shadow="always"), scene)
+    assert not avoids_shadow(resolve("tiny", avoid_shadow="indoor", agent="wheeled"), load_scene("vizdoom_my_way_home"))
 
 
 def test_cli_episode_outputs_and_coverage_from_reconstruction(tmp_path):
