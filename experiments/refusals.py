@@ -197,32 +197,24 @@ def main():
                     help="--seen-free: the depth images of the planning camera or of the sensor")
     add_arguments(ap)
     args = ap.parse_args()
-    if args.episodes and args.seen_free:
-        res = seen_free([d for d in args.episodes.split(",") if d], args.seen_free, args.seen_camera)
-        print("| policy, scenes | episodes | translations | " + " | ".join(f"{k}: moves / refused" for k in SEEN_CLASSES)
-              + " |")
-        print("|---|---|---|" + "---|" * len(SEEN_CLASSES))
+    if args.episodes:
+        folders = [d for d in args.episodes.split(",") if d]
+        if args.seen_free:
+            res, classes, head = seen_free(folders, args.seen_free, args.seen_camera), SEEN_CLASSES, "policy, scenes"
+            extra = dict(samples=args.seen_free, camera=args.seen_camera)
+        else:
+            res, classes, head, extra = directions(folders), MOVE_KINDS, "policy", {}
+        print(f"| {head} | episodes | translations | " + " | ".join(f"{k}: moves / refused" for k in classes) + " |")
+        print("|---|---|---|" + "---|" * len(classes))
         for key, r in res.items():
             print(f"| {key} | {r['episodes']} | {sum(r['moves'].values())} | "
-                  + " | ".join(f"{r['moves'][k]} / {r['refused'][k]}" for k in SEEN_CLASSES) + " |")
-            for row in r["refusals"]:
-                print(f"    refused: {row}")
+                  + " | ".join(f"{r['moves'][k]} / {r['refused'][k]}" for k in classes) + " |")
+            if args.seen_free:
+                for row in r["refusals"]:
+                    print(f"    refused: {row}")
         if args.out:
-            Path(args.out).write_text(json.dumps(dict(episodes=args.episodes.split(","), samples=args.seen_free,
-                                                      camera=args.seen_camera,
-                                                      policies=res), indent=1) + "\n")
-        return
-    if args.episodes:
-        res = directions([d for d in args.episodes.split(",") if d])
-        print("| policy | episodes | translations | " + " | ".join(f"{k}: moves / refused" for k in MOVE_KINDS)
-              + " |")
-        print("|---|---|---|" + "---|" * len(MOVE_KINDS))
-        for pol, r in res.items():
-            print(f"| {pol} | {r['episodes']} | {sum(r['moves'].values())} | "
-                  + " | ".join(f"{r['moves'][k]} / {r['refused'][k]}" for k in MOVE_KINDS) + " |")
-        if args.out:
-            Path(args.out).write_text(json.dumps(dict(episodes=args.episodes.split(","), policies=res), indent=1)
-                                      + "\n")
+            Path(args.out).write_text(json.dumps(dict(episodes=args.episodes.split(","), **extra, policies=res),
+                                                 indent=1) + "\n")
         return
     fields = overrides_from(args)
     inspect = {int(x) for x in args.inspect.split(",") if x}
