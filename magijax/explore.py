@@ -295,9 +295,9 @@ def _decide(st: _Statics, agent: Agent, task: Task):
     g, belief = imagine.refresh(st.rules, agent.gaussians, agent.belief, k_occ)
     agent = agent.replace(gaussians=g, belief=belief)
     obstacles = imagine.surface_obstacles(st.rules, belief.map)  # the search's obstacle points, for every policy
-    stop = occupied_along(st.rules, task.space, agent.pose, belief, agent.flown)  # and its test along the moves
-    stop = shadow_stop(st, agent, task) if stop is None else stop | shadow_stop(st, agent, task)
-    allowed = ~stop
+    stop = shadow_stop(st, agent, task)  # and the tests along the moves
+    along = occupied_along(st.rules, task.space, agent.pose, belief, agent.flown)
+    allowed = ~stop if along is None else ~(stop | along)
     if st.kind == "random":
         a = random_action(task.space, agent.pose, g, task.safety, k_act, allowed=allowed, refused=agent.refused,
                           flown=agent.flown, blocking=blocking(agent, task), obstacles=obstacles)
@@ -445,9 +445,9 @@ def _setup(scene: Scene, cfg: ExploreConfig, policy: str, seed: int, start: int 
                 safety=jnp.float32(safety_radius(cfg, scene, unit)),
                 max_range=jnp.float32(DEFAULT_MAX_RANGE_FRACTION * scene.scale), neighbours=jnp.asarray(neighbours),
                 n_beams=jnp.int32(nb), horizon=jnp.int32(nh), n_f=jnp.int32(nf),
-                look_first=jnp.asarray(looks_first(cfg, scene)),
+                look_first=jnp.asarray(rule_on("look_first", cfg, scene)),
                 look_evidence=jnp.asarray(cfg.look_first_seen == "evidence"),
-                avoid_shadow=jnp.asarray(avoids_shadow(cfg, scene)), body_margin=jnp.float32(margin),
+                avoid_shadow=jnp.asarray(rule_on("avoid_shadow", cfg, scene)), body_margin=jnp.float32(margin),
                 active=jnp.ones((), bool))
     map0 = init_map(cfg.surface_capacity, CAMERA_HISTORY, cfg.n_proxies, scene.scene_box,
                     points_per_view=cfg.points_per_view, seed=seed)
@@ -465,19 +465,13 @@ def _setup(scene: Scene, cfg: ExploreConfig, policy: str, seed: int, start: int 
                   margin=margin, tracker=tracker)
 
 
-def looks_first(cfg: ExploreConfig, scene: Scene) -> bool:
-    """Whether the agent of an episode moves only through space some view has seen (``look_first``:
-    "indoor" = the drone in indoor scenes; the wheeled robot's level camera can never look at the space above
-    and below it, so only "always" turns the rule on for it)."""
-    return cfg.look_first == "always" or (cfg.look_first == "indoor" and scene.kind == "indoor"
-                                          and cfg.agent == "drone")
-
-
-def avoids_shadow(cfg: ExploreConfig, scene: Scene) -> bool:
-    """Whether the agent of an episode avoids the shadow of what its depth images saw (``avoid_shadow``:
-    "indoor" = the drone in indoor scenes, as `looks_first`)."""
-    return cfg.avoid_shadow == "always" or (cfg.avoid_shadow == "indoor" and scene.kind == "indoor"
-                                          and cfg.agent == "drone")
+def rule_on(name: str, cfg: ExploreConfig, scene: Scene) -> bool:
+    """Whether the rule ``name`` ("look_first": move only through space some view has seen; "avoid_shadow": no
+    move into the shadow of what the depth images saw) applies to an episode: its value "always", or
+    "indoor" for the drone in an indoor scene (the wheeled robot's level camera never looks at the space
+    above and below it, so only "always" turns a rule on for it), never for "never"."""
+    value = getattr(cfg, name)
+    return value == "always" or (value == "indoor" and scene.kind == "indoor" and cfg.agent == "drone")
 
 
 def surface_gaussians(cfg: ExploreConfig) -> int:

@@ -670,7 +670,8 @@ class PlanState:
       pose: current pose, a state of the config's space.
       n_beams, horizon: int32 scalars in ``[1, max_beams]`` / ``[1, max_horizon]``.
       first_ok: ``[A]`` bool, moves allowed from the current pose (False for moves the simulator refused
-        there, and with ``along_moves`` those `policies.occupied_along` stops); all True by default.
+        there, with ``along_moves`` those `policies.occupied_along` stops, with ``avoid_shadow`` those
+        `explore.shadow_stop` stops); all True by default.
       refused: ``[M, 2, 3]`` (start, end) positions of moves the simulator refused before (NaN rows empty;
         `actions.known_move`): invalid at every step of the search, in both directions. None: none.
       flown: ``[M, 2, 3]`` (start, end) positions of moves the agent has flown (NaN rows empty): valid at every

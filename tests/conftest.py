@@ -63,6 +63,21 @@ def moves_clear_of(log, skip=None):
     return tested
 
 
+def free_depth64(depth, max_range, pool: int = 1):
+    """float64 reference of `ViewMemory.remember`'s free depth: pixels without a hit read the range, cells of
+    pool x pool pixels (edge-padded) take their least depth, then each cell the least of it and its 8
+    neighbours (edge-clamped)."""
+    d = np.where(depth > 0, depth, max_range).astype(np.float64)
+    h, w = -(-d.shape[0] // pool), -(-d.shape[1] // pool)
+    d = np.pad(d, ((0, h * pool - d.shape[0]), (0, w * pool - d.shape[1])), mode="edge")
+    d = d.reshape(h, pool, w, pool).min(axis=(1, 3))
+    out = np.empty_like(d)
+    for i in range(h):
+        for j in range(w):
+            out[i, j] = d[max(i - 1, 0):i + 2, max(j - 1, 0):j + 2].min()
+    return out
+
+
 def experiment_script(name: str):
     """The module of ``experiments/<name>.py`` (the scripts are not a package)."""
     import importlib.util

@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import free_depth64
 from magijax.actions import (DRONE_ACTIONS, SEEN_FREE, SEEN_NONE, SEEN_SHADOW, DronePose, ViewMemory, drone_grid,
                              empty_moves, legal_moves, moves_in_shadow, scene_action_space, seen_points,
                              segment_blocked, wheeled)
@@ -241,21 +242,6 @@ def test_obstacle_points_block_like_occupied_gaussians_by_float64_distances():
     np.testing.assert_array_equal(legal_moves(SPACE, s, none, r, refused=refused, obstacles=few)[1], want)
 
 
-def _reach64(depth, max_range, pool):
-    """float64 reference of `ViewMemory.remember`'s free depth: pixels without a hit read the range, cells of
-    pool x pool pixels (edge-padded) take their least depth, then each cell the least of it and its 8
-    neighbours (edge-clamped)."""
-    d = np.where(depth > 0, depth, max_range).astype(np.float64)
-    h, w = -(-d.shape[0] // pool), -(-d.shape[1] // pool)
-    d = np.pad(d, ((0, h * pool - d.shape[0]), (0, w * pool - d.shape[1])), mode="edge")
-    d = d.reshape(h, pool, w, pool).min(axis=(1, 3))
-    out = np.empty_like(d)
-    for i in range(h):
-        for j in range(w):
-            out[i, j] = d[max(i - 1, 0):i + 2, max(j - 1, 0):j + 2].min()
-    return out
-
-
 def _seen64(cam, views, points, margin, max_range, pool):
     """float64 reference of `seen_points`: (class per point, ambiguous per point: within 1e-3 of a pixel edge
     or of the free-depth test, where float32 may decide otherwise)."""
@@ -264,7 +250,7 @@ def _seen64(cam, views, points, margin, max_range, pool):
     ambiguous = np.zeros(len(points), bool)
     for c2w, depth in views:
         c2w = np.asarray(c2w, np.float64)
-        reach = _reach64(depth, max_range, pool)
+        reach = free_depth64(depth, max_range, pool)
         xyz = (points - c2w[:3, 3]) @ c2w[:3, :3]
         z = xyz[:, 2]
         zs = np.where(z > 1e-9, z, 1e-9)

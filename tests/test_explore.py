@@ -6,12 +6,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from conftest import moves_clear_of, write_mesh
+from conftest import free_depth64, moves_clear_of, write_mesh
 from magijax.actions import drone_grid
 from magijax.cli import main
 from magijax.config import resolve
-from magijax.explore import (compiled_programs, explore, explore_batch, looks_first, safety_radius, avoids_shadow,
-                             shadow_stop)
+from magijax.explore import compiled_programs, explore, explore_batch, rule_on, safety_radius, shadow_stop
 from magijax.gaussians import Gaussians
 from magijax.metrics import CoverageTracker, surface_samples
 from magijax.policies import frontier_action, occupied_along, random_action
@@ -111,7 +110,7 @@ def test_looking_before_moving_keeps_every_move_clear_of_space_never_seen():
     assert {k: f._cache_size() for k, f in compiled_programs().items()} == traces
     # where the rule applies: the drone indoors by default, never the wheeled robot unless "always"
     indoor, outdoor = load_scene("vizdoom_my_way_home"), load_scene("castle_60m")
-    rule = [looks_first(resolve("tiny", look_first=lf, agent=ag), sc) for lf in ("indoor", "always", "never")
+    rule = [rule_on("look_first", resolve("tiny", look_first=lf, agent=ag), sc) for lf in ("indoor", "always", "never")
             for ag in ("drone", "wheeled") for sc in (indoor, outdoor)]
     assert rule == [True, False, False, False, True, True, True, True] + [False] * 4
 
@@ -209,10 +208,8 @@ def test_no_policy_takes_a_move_into_the_shadow_of_what_it_saw():
             a = jax.device_get(jax.tree_util.tree_map(lambda x: x[lane], agents))
             task = jax.device_get(jax.tree_util.tree_map(lambda x: x[lane], tasks))
             assert int(a.views.count) == t + 1 and a.views.pool == 1 and float(task.body_margin) == np.float32(setup.margin)
-            depth = capture_depth(scene, setup.statics.cam, np.asarray(a.views.c2w[t])).astype(np.float64)
-            d = np.pad(np.where(depth > 0, depth, DEFAULT_MAX_RANGE_FRACTION * scene.scale), 1, mode="edge")
-            h, w = depth.shape
-            want = np.min([d[i:i + h, j:j + w] for i in range(3) for j in range(3)], axis=0)
+            depth = capture_depth(scene, setup.statics.cam, np.asarray(a.views.c2w[t]))
+            want = free_depth64(depth, DEFAULT_MAX_RANGE_FRACTION * scene.scale)
             np.testing.assert_allclose(np.asarray(a.views.reach[t]), want, rtol=1e-6)
             stop = shadow_stop(setup.statics, a, task.replace(avoid_shadow=np.bool_(True)))
             log.setdefault((setup.policy, setup.cfg.avoid_shadow), []).append(np.asarray(stop))
@@ -225,10 +222,12 @@ def test_no_policy_takes_a_move_into_the_shadow_of_what_it_saw():
         stopped = [t for t, (a, stop) in enumerate(zip(ep.actions, stops)) if a >= 0 and stop[a]]
         assert (stopped == []) == (spec["avoid_shadow"] == "always"), (spec, stopped)
         assert any(0 <= a < 6 for a in ep.actions)
-    assert avoids_shadow(resolve("tiny", avoid_shadow="indoor"), load_scene("vizdoom_my_way_home"))
-    assert not avoids_shadow(resolve("tiny", avoid_shadow="indoor"), scene)
-    assert avoids_shadow(resolve("tiny", avoid_shadow="always"), scene)
-    assert not avoids_shadow(resolve("tiny", avoid_shadow="indoor", agent="wheeled"), load_scene("vizdoom_my_way_home"))
+    indoor = load_scene("vizdoom_my_way_home")
+    assert rule_on("avoid_shadow", resolve("tiny", avoid_shadow="indoor"), indoor)
+    assert not rule_on("avoid_shadow", resolve("tiny", avoid_shadow="indoor"), scene)
+    assert rule_on("avoid_shadow", resolve("tiny", avoid_shadow="always"), scene)
+    assert not rule_on("avoid_shadow", resolve("tiny", avoid_shadow="indoor", agent="wheeled"), indoor)
+    assert not rule_on("avoid_shadow", resolve("tiny", avoid_shadow="never"), indoor)
 
 
 def test_cli_episode_outputs_and_coverage_from_reconstruction(tmp_path):
