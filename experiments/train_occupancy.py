@@ -7,8 +7,9 @@
     python experiments/train_occupancy.py --views walk --procedural 200 --budget-min 30 --out OUT
                                                            # the model trained on the agent's own walks
                                                            # (OUT = checkpoints/walk/occupancy_small)
-    python experiments/train_occupancy.py --local-k 8      # the preset with 8 neighbours per scale
-                                                           # (checkpoints/k8; results under runs/k8)
+    python experiments/train_occupancy.py --local-k 16     # the preset with 16 neighbours per scale, the
+                                                           # model shipped before 2026-12-18 (checkpoints/k16;
+                                                           # results under runs/k16)
 
 Data: `magijax.occupancy.data` examples from the 9 training bundled scenes + procedural shapes, cached as
 npz shards under ``--cache`` (resumable); validation on the 3 held-out scenes of `data.VAL_SCENES`.
@@ -103,7 +104,8 @@ def main(argv=None) -> dict:
     if args.local_k is not None and args.local_k != cfg.local_k:
         if args.local_k < 1:
             raise SystemExit(f"--local-k must be >= 1, got {args.local_k}")
-        cfg = dataclasses.replace(cfg, name=f"{cfg.name}-k{args.local_k}", local_k=args.local_k)
+        base = cfg.name.removesuffix(f"-k{cfg.local_k}")  # small-k8 with --local-k 16: small-k16
+        cfg = dataclasses.replace(cfg, name=f"{base}-k{args.local_k}", local_k=args.local_k)
     variant = variant_name(ap, args, cfg != M.preset(args.preset))
     # the default outputs of any recipe but the shipped one never overwrite the shipped checkpoint and its docs
     args.out = args.out or str(ROOT / "checkpoints" / (f"{variant}/occupancy_small" if variant else "occupancy_small"))

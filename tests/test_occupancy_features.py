@@ -25,7 +25,7 @@ def brute_knn(points, valid, queries, k):
                                                              (400, 300, 37, 8), (9000, 8000, 150, 8)])
 def test_knn_equals_numpy_brute_force(n_points, n_valid, n_queries, k):
     """One top-k (400 points) and the two-stage top-k over blocks (9000 points, also with fewer valid points
-    than k), over several query steps with a padded last one; at k = 16 (shipped) and k = 8 (checkpoints/k8)."""
+    than k), over several query steps with a padded last one; at k = 8 (shipped) and k = 16 (checkpoints/k16)."""
     rng = np.random.default_rng(0)
     points = rng.uniform(-1, 1, (n_points, 3)).astype(np.float32)
     valid = np.zeros(n_points, bool)

@@ -126,8 +126,9 @@ PAPER = OccupancyConfig(name="paper", global_points=2048, global_dim=128, global
                         local_gain=8.0, local_dim=128, local_blocks=2, local_heads=4, local_qk=32,
                         local_ffn=128, local_out=256, query_hidden=(128, 256, 512), head_hidden=(512, 256),
                         chunk=512)
-# CPU preset: the same structure, thin.
-SMALL = OccupancyConfig()
+# CPU preset: the same structure, thin, with 8 neighbours per scale (the shipped checkpoint; trained as the
+# 16-neighbour recipe's `--local-k 8` variant, hence its name; docs/occupancy.md, "The shipped checkpoint").
+SMALL = OccupancyConfig(name="small-k8", local_k=8)
 PRESETS = {"paper": PAPER, "small": SMALL}
 
 
