@@ -4,7 +4,7 @@
     python experiments/train_occupancy.py --smoke          # a 2-minute check of the whole pipeline
     python experiments/train_occupancy.py --evaluate checkpoints/occupancy_small   # a checkpoint on the validation
                                                            # set, by query class, against carving
-    python experiments/train_occupancy.py --views walk --procedural 200 --budget-min 30 --out OUT
+    python experiments/train_occupancy.py --views walk --procedural 200 --budget-min 30 --local-k 16 --out OUT
                                                            # the model trained on the agent's own walks
                                                            # (OUT = checkpoints/walk/occupancy_small)
     python experiments/train_occupancy.py --local-k 16     # the preset with 16 neighbours per scale, the
@@ -207,7 +207,7 @@ RECIPE_FLAGS = ("train_examples", "val_examples", "procedural", "steps", "batch"
 def variant_name(ap, args, other_k: bool) -> str:
     """"" for the shipped recipe (every flag that shapes the model or its results at its default), else a
     folder name for the run's outputs: the preset if not small, ``walk``, ``k<K>``, then ``<flag><value>`` of
-    each other changed flag, joined by "_" (e.g. ``walk_k8``, ``seed1``)."""
+    each other changed flag, joined by "_" (e.g. ``walk_k16``, ``seed1``)."""
     parts = ([args.preset] if args.preset != "small" else []) + (["walk"] if args.views == "walk" else [])
     parts += [f"k{args.local_k}"] if other_k else []
     parts += [f"{f.replace('_', '')}{getattr(args, f):g}" for f in RECIPE_FLAGS

@@ -6,7 +6,8 @@ buffer with a validity mask) and the camera history ``C_t``. Structure (dimensio
 - global branch, once per map: G surface points -> point embedding (Linear 3 -> d-3, GELU, Linear, concat
   xyz = d) -> pre-LayerNorm transformer blocks -> pooling (LayerNorm, Linear to F/2, concat masked max-pool
   and mean-pool) -> F_g;
-- local branch, per query and per scale s = 0, 1, 2: the k = 16 nearest neighbours in the surface cloud
+- local branch, per query and per scale s = 0, 1, 2: the k nearest neighbours (``local_k``: 8 in the shipped
+  ``small`` preset, 16 in the paper's) in the surface cloud
   hash-subsampled by ``downsample ** s``, as offsets neighbour - query (plus their length), each scale its
   own embedding + transformer + pooling -> F_l;
 - query embedding MLP of the query position;
@@ -72,7 +73,7 @@ class OccupancyConfig:
       evidence_features: the head also sees the query's carving evidence (module docstring).
     """
 
-    name: str = "small"
+    name: str = "small"  # the defaults are the 16-neighbour recipe; `SMALL` is it with local_k = 8
     global_points: int = 256
     global_dim: int = 64
     global_blocks: int = 2
