@@ -126,7 +126,7 @@ def seen_free(folders, samples: int, camera: str = "plan") -> dict:
     """Per policy and scene kind: translations and refused ones by the class of `actions.seen_points` (the
     worst point of the move), with each refusal's (scene, start, step, class, distance to its first point not
     seen free); from the episode files under ``folders`` (drone episodes)."""
-    from magijax.actions import ViewMemory, scene_action_space, seen_points
+    from magijax.actions import SEEN_NONE, SEEN_SHADOW, ViewMemory, scene_action_space, seen_points
     from magijax.camera import Camera
     from magijax.sensor import DEFAULT_MAX_RANGE_FRACTION, capture_depth
 
@@ -169,7 +169,8 @@ def seen_free(folders, samples: int, camera: str = "plan") -> dict:
             s = np.arange(1, samples + 1) / samples * (length + margin)
             pts = p0 + s[:, None] * (delta / length)
             cls = np.asarray(classes(cam, mem, jnp.int32(t), pts.astype(np.float32), margin))
-            kind = "shadow" if np.any(cls == 1) else "unseen" if np.any(cls == 2) else "free"  # shadow first
+            kind = ("shadow" if np.any(cls == SEEN_SHADOW) else "unseen" if np.any(cls == SEEN_NONE)  # shadow first
+                    else "free")
             r["moves"][kind] += 1
             if ep["refused"][t]:
                 r["refused"][kind] += 1
