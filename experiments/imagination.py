@@ -332,17 +332,22 @@ def figure(records: list[dict], ceilings: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(1, 3, figsize=(15, 4.2))
-    for rec in records:
+    scenes = list(dict.fromkeys(rec["scene"] for rec in records))
+    starts = sorted({rec["start"] for rec in records})
+    styles = ("-", "--", ":", "-.")
+    for rec in records:  # one colour per scene, one line style per start: every curve its own
         rows = rec["rows"][:-1]
         plans = np.array([r["plan_value"] for r in rows])
         first = plans[np.isfinite(plans)][0]
         lab = f"{rec['scene']} {rec['start']}"
-        ln, = ax[0].semilogy(np.maximum(plans / first, 1e-6), lw=0.8, label=lab)
+        ln, = ax[0].semilogy(np.maximum(plans / first, 1e-6), lw=0.8, label=lab,
+                             color=plt.cm.tab10(scenes.index(rec["scene"]) % 10),
+                             ls=styles[starts.index(rec["start"]) % len(styles)])
         mass = np.array([r["imag_mass"] for r in rows])
         ceil = ceilings.get(rec["scene"])
         if ceil is not None:
             left = (ceil - np.array(rec["coverage"][:-1])) / max(ceil - rec["coverage"][0], 1e-9)
-            ax[1].plot(left, mass / mass[0], lw=0.8, color=ln.get_color())
+            ax[1].plot(left, mass / mass[0], lw=0.8, color=ln.get_color(), ls=ln.get_linestyle())
         g = np.array(rec["gains"])
         ax[2].scatter(np.maximum(g, 1e-3), np.diff(rec["coverage"]) * 100, s=3, color=ln.get_color())
     ax[0].axhline(STALL_SHARE, color="k", ls="--", lw=0.8)
