@@ -21,6 +21,22 @@ class _G:  # only means and opacity are read by the collision test
 SPACE = drone_grid([-8.0, -8.0, 0.0], [8.0, 8.0, 4.0], shape=(4, 4, 2))
 
 
+# the tests below call these compiled whole, as the planner and the episode step do: an op-by-op run costs a
+# compile per primitive and shape, most of the tests' time
+@jax.jit
+def _legal(space, state, means, opacity, safety_radius, **kw):
+    return legal_moves(space, state, _G(means, opacity), safety_radius, **kw)
+
+
+def legal(space, state, g, safety_radius, **kw):
+    """`legal_moves`, compiled (``g``: a `_G`)."""
+    return _legal(space, state, g.means, g.opacity, safety_radius, **kw)
+
+
+shadow_moves = jax.jit(moves_in_shadow, static_argnames="samples")
+seen, remember = jax.jit(seen_points), jax.jit(ViewMemory.remember)
+
+
 def test_drone_grid_has_ten_moves_and_cell_centres():
     assert SPACE.n_actions == 10 == len(DRONE_ACTIONS)
     s = SPACE.state((0, 3, 1, 2, 0))
@@ -148,16 +164,16 @@ def test_flown_moves_stay_valid_in_a_passage_the_imagined_map_has_narrowed():
     np.testing.assert_allclose(p_here - p_there, [4.0, 0.0, 0.0])
     flown = empty_moves(4)
     flown[2] = [p_there, p_here]  # as flown, the reverse of the way back
-    _, plain = legal_moves(SPACE, here, g, 0.5)
-    _, valid = legal_moves(SPACE, here, g, 0.5, flown=flown)
+    _, plain = legal(SPACE, here, g, 0.5)
+    _, valid = legal(SPACE, here, g, 0.5, flown=flown)
     assert not bool(plain[1])  # -x, the way back, is blocked by the flanking obstacles
     want = np.asarray(plain).copy()
     want[1] = True
     np.testing.assert_array_equal(valid, want)
-    _, valid_there = legal_moves(SPACE, there, g, 0.5, flown=flown)  # and forwards from the other end
-    assert bool(valid_there[0]) and not bool(legal_moves(SPACE, there, g, 0.5)[1][0])
+    _, valid_there = legal(SPACE, there, g, 0.5, flown=flown)  # and forwards from the other end
+    assert bool(valid_there[0]) and not bool(legal(SPACE, there, g, 0.5)[1][0])
     # a move the simulator refused stays invalid even if it were also remembered as flown
-    _, both = legal_moves(SPACE, here, g, 0.5, refused=flown, flown=flown)
+    _, both = legal(SPACE, here, g, 0.5, refused=flown, flown=flown)
     assert not bool(both[1])
 
 
@@ -167,31 +183,31 @@ def test_wall_blocks_moves_through_it():
     wall = np.concatenate([np.zeros((len(yz), 1)), yz], 1)
     g = _G(wall, np.full(len(wall), 0.9))
     s = SPACE.state((1, 1, 0, 2, 0))  # x = -2
-    _, valid = legal_moves(SPACE, s, g, 0.5)
+    _, valid = legal(SPACE, s, g, 0.5)
     want = np.ones(10, bool)
     want[0] = False  # +x crosses the wall
     want[5] = False  # -z leaves the grid (iz = 0)
     np.testing.assert_array_equal(valid, want)
     # transparent (opacity <= 0.5) Gaussians are not obstacles; radius 0 disables the test
-    np.testing.assert_array_equal(legal_moves(SPACE, s, _G(wall, np.full(len(wall), 0.5)), 0.5)[1], want | (np.arange(10) == 0))
-    np.testing.assert_array_equal(legal_moves(SPACE, s, g, 0.0)[1], want | (np.arange(10) == 0))
+    np.testing.assert_array_equal(legal(SPACE, s, _G(wall, np.full(len(wall), 0.5)), 0.5)[1], want | (np.arange(10) == 0))
+    np.testing.assert_array_equal(legal(SPACE, s, g, 0.0)[1], want | (np.arange(10) == 0))
     # at the box edge the outward move is illegal even without obstacles
-    _, v_edge = legal_moves(SPACE, SPACE.state((0, 0, 0, 0, 0)), _G(wall, np.zeros(len(wall))), 0.5)
+    _, v_edge = legal(SPACE, SPACE.state((0, 0, 0, 0, 0)), _G(wall, np.zeros(len(wall))), 0.5)
     np.testing.assert_array_equal(v_edge, [True, False, True, False, True, False, True, False, True, True])
     # a transparent wall marked blocking (never seen, with "look before moving") is an obstacle like an opaque
     # one; a blocking mask that marks nothing changes nothing; a flown move stays valid through it
     clear = _G(wall, np.full(len(wall), 0.15))
-    np.testing.assert_array_equal(legal_moves(SPACE, s, clear, 0.5, blocking=np.ones(len(wall), bool))[1], want)
-    np.testing.assert_array_equal(legal_moves(SPACE, s, clear, 0.5, blocking=np.zeros(len(wall), bool))[1],
+    np.testing.assert_array_equal(legal(SPACE, s, clear, 0.5, blocking=np.ones(len(wall), bool))[1], want)
+    np.testing.assert_array_equal(legal(SPACE, s, clear, 0.5, blocking=np.zeros(len(wall), bool))[1],
                                   want | (np.arange(10) == 0))
     half = wall[:, 1] < 0  # only the wall's half at y < 0 (the move, at y = -2, crosses it)
-    np.testing.assert_array_equal(legal_moves(SPACE, s, clear, 0.5, blocking=half)[1], want)
-    np.testing.assert_array_equal(legal_moves(SPACE, s, clear, 0.5, blocking=~half & (wall[:, 1] > 2))[1],
+    np.testing.assert_array_equal(legal(SPACE, s, clear, 0.5, blocking=half)[1], want)
+    np.testing.assert_array_equal(legal(SPACE, s, clear, 0.5, blocking=~half & (wall[:, 1] > 2))[1],
                                   want | (np.arange(10) == 0))
     flown = empty_moves(2)
     p0 = np.asarray(SPACE.position(s))
     flown[0] = [p0, p0 + [4.0, 0, 0]]
-    assert bool(legal_moves(SPACE, s, clear, 0.5, flown=flown, blocking=np.ones(len(wall), bool))[1][0])
+    assert bool(legal(SPACE, s, clear, 0.5, flown=flown, blocking=np.ones(len(wall), bool))[1][0])
 
 
 def test_obstacle_points_block_like_occupied_gaussians_by_float64_distances():
@@ -206,11 +222,11 @@ def test_obstacle_points_block_like_occupied_gaussians_by_float64_distances():
     pts = p0 + rng.uniform(-3.0, 3.0, (400, 3))
     r = 0.5
     none = _G(pts[:1], np.zeros(1))  # one transparent Gaussian: only the obstacles block
-    _, free = legal_moves(SPACE, s, none, r)
+    _, free = legal(SPACE, s, none, r)
     for k in (0, 5, 40, 400):
         obs = np.full((450, 3), np.nan)
         obs[:k] = pts[:k]
-        _, valid = legal_moves(SPACE, s, none, r, obstacles=obs)
+        _, valid = legal(SPACE, s, none, r, obstacles=obs)
         want = np.asarray(free).copy()
         for a in range(len(p1)):
             d = p1[a] - p0
@@ -224,22 +240,22 @@ def test_obstacle_points_block_like_occupied_gaussians_by_float64_distances():
         np.testing.assert_array_equal(valid, want)
     assert not np.all(want[np.asarray(free)])  # some legal move is blocked by the 400 points
     # the same points as occupied Gaussians block the same moves
-    np.testing.assert_array_equal(legal_moves(SPACE, s, _G(pts, np.full(len(pts), 0.9)), r)[1], valid)
+    np.testing.assert_array_equal(legal(SPACE, s, _G(pts, np.full(len(pts), 0.9)), r)[1], valid)
     # a flown move is valid whatever the obstacles
     a = int(np.flatnonzero(np.asarray(free) & ~np.asarray(valid))[0])
     flown = empty_moves(2)
     flown[0] = [p0, p1[a]]
-    assert bool(legal_moves(SPACE, s, none, r, flown=flown, obstacles=obs)[1][a])
+    assert bool(legal(SPACE, s, none, r, flown=flown, obstacles=obs)[1][a])
     # a move the simulator refused stays invalid with obstacles too, and only that move changes
     few = np.full((8, 3), np.nan)
     few[:5] = pts[:5]
-    valid_few = np.asarray(legal_moves(SPACE, s, none, r, obstacles=few)[1])
+    valid_few = np.asarray(legal(SPACE, s, none, r, obstacles=few)[1])
     b = int(np.flatnonzero(valid_few & np.any(p1 != p0, axis=1))[0])  # a translation the five points allow
     refused = empty_moves(2)
     refused[0] = [p1[b], p0]  # remembered the other way round
     want = valid_few.copy()
     want[b] = False
-    np.testing.assert_array_equal(legal_moves(SPACE, s, none, r, refused=refused, obstacles=few)[1], want)
+    np.testing.assert_array_equal(legal(SPACE, s, none, r, refused=refused, obstacles=few)[1], want)
 
 
 def _seen64(cam, views, points, margin, max_range, pool):
@@ -282,10 +298,10 @@ def test_seen_points_match_a_float64_per_pixel_reference(height, width, pool):
         depth = (depth * (rng.uniform(size=(height // 8 + 1, width // 8 + 1)) > 0.3)[v.astype(int), u.astype(int)])
         depth = depth.astype(np.float32)
         views.append((c2w, depth))
-        mem = mem.remember(c2w, depth, 15.0)
+        mem = remember(mem, c2w, depth, 15.0)
     assert int(mem.count) == 9
     points = rng.uniform(-12, 12, (4000, 3))
-    got = np.asarray(seen_points(cam, mem, points, 0.3))
+    got = np.asarray(seen(cam, mem, points, 0.3))
     want, ambiguous = _seen64(cam, views[-6:], points, 0.3, 15.0, pool)
     assert ambiguous.mean() < 0.02, ambiguous.mean()
     np.testing.assert_array_equal(got[~ambiguous], want[~ambiguous])
@@ -293,7 +309,7 @@ def test_seen_points_match_a_float64_per_pixel_reference(height, width, pool):
     # with all 9 views the answer differs: the ring dropped the first three
     assert np.any(_seen64(cam, views, points, 0.3, 15.0, pool)[0][~ambiguous] != got[~ambiguous])
     # no view kept: nothing seen
-    assert np.all(np.asarray(seen_points(cam, ViewMemory.empty(height, width, 6), points, 0.3)) == SEEN_NONE)
+    assert np.all(np.asarray(seen(cam, ViewMemory.empty(height, width, 6), points, 0.3)) == SEEN_NONE)
 
 
 def test_moves_in_shadow_stop_moves_behind_a_wall():
@@ -326,7 +342,7 @@ def test_moves_in_shadow_stop_moves_behind_a_wall():
             out[:, a] = np.any(cls == SEEN_SHADOW), np.any(cls == SEEN_NONE), vertical[a] and np.any(cls != SEEN_FREE)
         return out, p0, p1
 
-    got = np.asarray(moves_in_shadow(SPACE, s, mem, cam, margin, samples=k))
+    got = np.asarray(shadow_moves(SPACE, s, mem, cam, margin, samples=k))
     (want, unseen, _), p0, p1 = reference(s)
     np.testing.assert_array_equal(got, want)
     assert got[0] and not got[1] and unseen[1] and not got[6:].any()
@@ -339,16 +355,16 @@ def test_moves_in_shadow_stop_moves_behind_a_wall():
         assert blind[4] == plus_z
         for on_shadow in (False, True):
             for on_vertical in (False, True):
-                got2 = np.asarray(moves_in_shadow(SPACE, pose, mem, cam, margin, samples=k, shadow=on_shadow,
+                got2 = np.asarray(shadow_moves(SPACE, pose, mem, cam, margin, samples=k, shadow=on_shadow,
                                                   vertical=on_vertical))
                 np.testing.assert_array_equal(got2, (on_shadow & shadow) | (on_vertical & blind))
     # the +x move through the wall, flown before (say the wall was a door), is not stopped
     flown = empty_moves(2)
     flown[0] = [p1[0], p0]
-    assert not bool(moves_in_shadow(SPACE, s, mem, cam, margin, flown=flown)[0])
+    assert not bool(shadow_moves(SPACE, s, mem, cam, margin, flown=flown)[0])
     # a shorter reach of the view (a surface at z-depth 3, between the camera and x = 2) puts the whole +x
     # move in shadow, and a view with no hit (depth 0 = the range) frees it
     near = ViewMemory.empty(49, 85).remember(c2w, np.full((49, 85), 3.0, np.float32), 30.0)
-    assert bool(moves_in_shadow(SPACE, s, near, cam, margin)[0])
+    assert bool(shadow_moves(SPACE, s, near, cam, margin)[0])
     open_ = ViewMemory.empty(49, 85).remember(c2w, np.zeros((49, 85), np.float32), 30.0)
-    assert not bool(moves_in_shadow(SPACE, s, open_, cam, margin)[0])
+    assert not bool(shadow_moves(SPACE, s, open_, cam, margin)[0])

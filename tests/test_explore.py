@@ -160,20 +160,22 @@ def test_random_and_frontier_treat_blocking_proxies_as_obstacles():
     only_x[0] = True  # of the moves, only +x is allowed by `allowed`
     obs = np.concatenate([wall, np.full((7, 3), np.nan, np.float32)])  # the wall as obstacle points
     empty = np.full_like(obs, np.nan)  # the same shape, every row empty
+    # compiled whole, as the episode step runs them (an op-by-op run costs a compile per primitive and shape)
+    draw, head = jax.jit(random_action), jax.jit(frontier_action)
     for k in range(5):
         key = jax.random.PRNGKey(k)
-        assert int(random_action(space, pose, clear, 0.5, key, allowed=only_x)) == 0
-        assert int(random_action(space, pose, clear, 0.5, key, allowed=only_x, blocking=block)) == -1
+        assert int(draw(space, pose, clear, 0.5, key, allowed=only_x)) == 0
+        assert int(draw(space, pose, clear, 0.5, key, allowed=only_x, blocking=block)) == -1
     key = jax.random.PRNGKey(0)
-    assert int(random_action(space, pose, clear, 0.5, key, allowed=only_x, obstacles=obs)) == -1
-    assert int(random_action(space, pose, clear, 0.5, key, allowed=only_x, obstacles=empty)) == 0
+    assert int(draw(space, pose, clear, 0.5, key, allowed=only_x, obstacles=obs)) == -1
+    assert int(draw(space, pose, clear, 0.5, key, allowed=only_x, obstacles=empty)) == 0
     n = len(wall)
     free = np.zeros(n, np.int32)
     args = (space, pose, clear, 0.5, jnp.asarray(wall), jnp.asarray(free), jnp.asarray(free),
             jnp.zeros((n, 1), jnp.int32), jnp.int32(-1), jnp.zeros(n, bool), jax.random.PRNGKey(0))
-    a, _, _ = frontier_action(*args, allowed=only_x)
-    b, _, _ = frontier_action(*args, allowed=only_x, blocking=block)
-    c, _, _ = frontier_action(*args, allowed=only_x, obstacles=obs)
+    a, _, _ = head(*args, allowed=only_x)
+    b, _, _ = head(*args, allowed=only_x, blocking=block)
+    c, _, _ = head(*args, allowed=only_x, obstacles=obs)
     assert int(a) == 0 and int(b) == -1 and int(c) == -1
 
 
@@ -182,11 +184,12 @@ def test_random_policy_takes_no_move_the_model_along_it_stops():
     step from the map, weights and flown moves it decided with (the episode's learned model; ``look_first``
     off so that translations are open); some moves were stopped, and some translations taken."""
     log = []
+    along = jax.jit(occupied_along, static_argnums=0)  # one compile, not an op-by-op run at every step
 
     def probe(t, setups, agents, tasks):
         a = jax.device_get(jax.tree_util.tree_map(lambda x: x[0], agents))
         task = jax.device_get(jax.tree_util.tree_map(lambda x: x[0], tasks))
-        log.append(np.asarray(occupied_along(setups[0].statics.rules, task.space, a.pose, a.belief, a.flown)))
+        log.append(np.asarray(along(setups[0].statics.rules, task.space, a.pose, a.belief, a.flown)))
 
     ep = explore_batch([dict(scene="vizdoom_my_way_home", policy="random", seed=0, along_moves=4,
                              look_first="never")], 10, "tiny", probe=probe)[0]
@@ -203,6 +206,7 @@ def test_no_policy_takes_a_move_into_the_shadow_of_what_it_saw():
     same call, take moves the rule would have stopped."""
     scene = load_scene("castle_60m")
     log = {}
+    stop_of = jax.jit(shadow_stop, static_argnums=0)  # one compile per policy, not an op-by-op run per lane and step
 
     def probe(t, setups, agents, tasks):
         for lane, setup in enumerate(setups):
@@ -212,7 +216,7 @@ def test_no_policy_takes_a_move_into_the_shadow_of_what_it_saw():
             depth = capture_depth(scene, setup.statics.cam, np.asarray(a.views.c2w[t]))
             want = free_depth64(depth, DEFAULT_MAX_RANGE_FRACTION * scene.scale)
             np.testing.assert_allclose(np.asarray(a.views.reach[t]), want, rtol=1e-6)
-            stop = shadow_stop(setup.statics, a, task.replace(avoid_shadow=np.bool_(True)))
+            stop = stop_of(setup.statics, a, task.replace(avoid_shadow=np.bool_(True)))
             log.setdefault((setup.policy, setup.cfg.avoid_shadow), []).append(np.asarray(stop))
 
     specs = [dict(scene=scene, policy=p, seed=0, avoid_shadow=v, look_first="never")
@@ -294,7 +298,8 @@ def test_random_action_draws_only_allowed_valid_moves():
     space, g, _ = _space_and_gaussians()
     pose = space.state((0, 0, 0, 2, 0))  # at the -x end: "-x" is illegal, y and z have one cell only
     allowed = jnp.ones(10, bool).at[6].set(False)
-    drawn = {int(random_action(space, pose, g, 0.0, k, allowed)) for k in jax.random.split(jax.random.PRNGKey(0), 200)}
+    draw = jax.jit(random_action)  # 200 draws: compiled once, not 200 op-by-op runs
+    drawn = {int(draw(space, pose, g, 0.0, k, allowed)) for k in jax.random.split(jax.random.PRNGKey(0), 200)}
     assert drawn == {0, 7, 8, 9}  # +x, -elev, +azim, -azim
 
 

@@ -39,8 +39,9 @@ def setup():
     g = Gaussians.from_proxies(proxies, np.full(300, 0.5, np.float32), radii=radii_from_knn(proxies))
     # one synthetic observation: a wall 6 m in front of a camera at the box centre looking along +x
     c2w = c2w_from_angles(jnp.array([-6.0, 0.0, 5.0]), 0.0, 0.0)
-    m = update_map(init_map(256, 8, 300, BOX, points_per_view=64), CAM, c2w, jnp.full((12, 16), 6.0),
-                   jnp.asarray(proxies), 0.5, max_range=30.0)
+    # compiled whole (an op-by-op run costs a compile per primitive and shape)
+    m = jax.jit(update_map)(init_map(256, 8, 300, BOX, points_per_view=64), CAM, c2w, jnp.full((12, 16), 6.0),
+                            jnp.asarray(proxies), 0.5, max_range=30.0)
     graphdef, params = init_model(TINY, seed=0)
     icfg = ImagineConfig(backend=OccupancyBackend("learned", TINY, graphdef), online_lr=1e-2, online_samples=64,
                          **PLAIN)
@@ -122,7 +123,7 @@ def test_occupancy_budget_refreshes_due_proxies_round_robin():
     proxies at a time, and proxies never seen are never Gaussians."""
     _, icfg, state, belief, _ = setup()
     full_cfg = dataclasses.replace(icfg, online_lr=0.0)
-    want = np.asarray(refresh(full_cfg, state.gaussians, belief, KEY)[0].opacity)
+    want = np.asarray(jax.jit(lambda g, b: refresh(full_cfg, g, b, KEY))(state.gaussians, belief)[0].opacity)
     seen = np.asarray(belief.map.seen_at) > 0
     m = 40
     part = dataclasses.replace(full_cfg, budget=m)

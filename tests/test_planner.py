@@ -87,6 +87,13 @@ def test_top_candidates_break_ties_towards_the_lower_index():
     np.testing.assert_array_equal(P.top_candidates(jnp.full(6, -jnp.inf), 3), [0, 1, 2])
 
 
+# the search's pieces, each compiled whole: an op-by-op run of them costs a compile per primitive and shape,
+# most of these tests' time (the search runs them inside one jit anyway)
+expand, select, direct_gains, cache_lookup, cache_insert, cached_gains, init_beams = (
+    jax.jit(f) for f in (P.expand, P.select, P.direct_gains, P.cache_lookup, P.cache_insert, P.cached_gains,
+                         P.init_beams))
+
+
 def small_problem(n_beams=2, max_beams=3):
     return P.problem(G, CAM, SPACE, n_beams, 2, D_TH, TOL, SAFETY, max_beams=max_beams, max_horizon=2,
                      render_options=P._options(RENDER))
@@ -101,12 +108,12 @@ def test_cache_lookup_finds_hits_and_numbers_new_poses_by_first_appearance():
                         depth=jnp.zeros((4, 1, 1)), size=jnp.int32(2))
     keys = jnp.array([c, a, c, d, b, d, e], jnp.int32)
     valid = jnp.array([True, True, True, True, True, False, True])
-    entry, first, n_new = P.cache_lookup(cache, keys, valid)
+    entry, first, n_new = cache_lookup(cache, keys, valid)
     np.testing.assert_array_equal(entry, [2, 0, 2, 3, 1, 3, 4])
     np.testing.assert_array_equal(first, [True, False, False, True, False, False, True])
     assert int(n_new) == 3
     # an invalid candidate whose pose is new on its own is never rendered
-    entry, first, n_new = P.cache_lookup(cache, jnp.array([e, a], jnp.int32), jnp.array([False, True]))
+    entry, first, n_new = cache_lookup(cache, jnp.array([e, a], jnp.int32), jnp.array([False, True]))
     assert not bool(first[0]) and int(n_new) == 0 and int(entry[1]) == 0
 
 
@@ -116,15 +123,15 @@ def test_select_keeps_the_best_with_ties_dead_slots_and_parent_novelty():
     novelty marked with the depth of its own candidate (`mark_observed` from the new pose)."""
     p = small_problem(n_beams=2)
     n_act, n = SPACE.n_actions, G.novelty.shape[0]
-    beams = P.init_beams(p, SPACE.state(START), G.novelty)
+    beams = init_beams(p, SPACE.state(START), G.novelty)
     beams = beams.replace(value=jnp.array([1.0, 0.5, -jnp.inf]),
                           novelty=jnp.stack([jnp.full(n, 0.1), jnp.full(n, 0.2), jnp.full(n, 0.3)]))
-    nxt, valid = P.expand(p, beams, 1)
+    nxt, valid = expand(p, beams, 1)
     assert not bool(valid[2 * n_act:].any())  # the dead beam expands to nothing
     gains = jnp.zeros(3 * n_act).at[n_act + 4].set(1.0).at[3].set(0.5).at[7].set(0.5)  # 1.5 (b1), 1.5, 1.5
     valid = valid.at[jnp.array([3, 7, n_act + 4])].set(True)
     depth = jnp.zeros((3 * n_act, 12, 16)).at[7].set(50.0)  # only candidate 7's view sees anything
-    new, (parent, action, gain, pose, _) = P.select(p, beams, nxt, valid, gains, depth)
+    new, (parent, action, gain, pose, _) = select(p, beams, nxt, valid, gains, depth)
     np.testing.assert_array_equal(parent[:2], [0, 0])  # indices 3 and 7 beat n_act + 4 on the tie
     np.testing.assert_array_equal(action[:2], [3, 7])
     np.testing.assert_allclose(new.value, [1.5, 1.5, -np.inf])
@@ -138,9 +145,9 @@ def test_select_keeps_the_best_with_ties_dead_slots_and_parent_novelty():
 def test_expand_applies_first_ok_at_the_first_step_only():
     p = small_problem(n_beams=1)
     p = p.replace(first_ok=jnp.ones(SPACE.n_actions, bool).at[0].set(False).at[8].set(False))
-    beams = P.init_beams(p, SPACE.state(START), G.novelty)
-    _, v0 = P.expand(p, beams, 0)
-    _, v1 = P.expand(p, beams, 1)
+    beams = init_beams(p, SPACE.state(START), G.novelty)
+    _, v0 = expand(p, beams, 0)
+    _, v1 = expand(p, beams, 1)
     _, ok = legal_moves(SPACE, SPACE.state(START), G, SAFETY)
     np.testing.assert_array_equal(v1[:SPACE.n_actions], ok)
     np.testing.assert_array_equal(v0[:SPACE.n_actions], np.asarray(ok) & np.asarray(p.first_ok))
@@ -152,18 +159,18 @@ def test_cached_gains_equal_direct_renders_and_each_pose_renders_once():
     gain is linear in novelty), with two beams of different novelty proposing the same poses."""
     p = small_problem(n_beams=2, max_beams=2)
     n = G.novelty.shape[0]
-    beams = P.init_beams(p, SPACE.state(START), G.novelty)
+    beams = init_beams(p, SPACE.state(START), G.novelty)
     nov1 = np.ones(n, np.float32)
     nov1[::3] = 0.0
     beams = beams.replace(value=jnp.array([0.0, 0.0]), novelty=jnp.stack([G.novelty, jnp.asarray(nov1)]))
-    nxt, valid = P.expand(p, beams, 1)
-    direct, depth, n_direct = P.direct_gains(p, beams, nxt, valid)
+    nxt, valid = expand(p, beams, 1)
+    direct, depth, n_direct = direct_gains(p, beams, nxt, valid)
     keys = P.pose_keys(nxt, p.n_cand)
     cache = P.init_cache(p, SPACE.state(START))
-    entry, first, n_new = P.cache_lookup(cache, keys, valid)
-    cache = P.cache_insert(p, cache, nxt, keys, first, n_new)
+    entry, first, n_new = cache_lookup(cache, keys, valid)
+    cache = cache_insert(p, cache, nxt, keys, first, n_new)
     assert int(n_new) == int(n_direct) // 2 and int(cache.size) == int(n_new)  # both beams share the poses
-    np.testing.assert_allclose(P.cached_gains(cache, entry, beams.novelty, valid), direct, rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(cached_gains(cache, entry, beams.novelty, valid), direct, rtol=1e-4, atol=1e-3)
     safe = np.minimum(np.asarray(entry), cache.keys.shape[0] - 1)
     np.testing.assert_array_equal(np.asarray(cache.depth)[safe][np.asarray(valid)], np.asarray(depth)[np.asarray(valid)])
     assert float(jnp.max(direct)) > 0
