@@ -407,7 +407,8 @@ def main():
             eps = explore_batch(specs, args.steps, args.preset, rules=args.rules, progress=True, probe=probe)
             print(f"{len(chunk)} episodes in {time.perf_counter() - t0:.0f} s", flush=True)
             for (n, k), ep, rows, diag in zip(chunk, eps, probe.rows, probe.diagnoses):
-                rec = dict(meta=meta, scene=n, start=k, auc=ep.auc, coverage=ep.coverage.tolist(),
+                rec = dict(meta=meta, machine=machine(), date=time.strftime("%Y-%m-%d"), scene=n, start=k,
+                           auc=ep.auc, coverage=ep.coverage.tolist(),
                            gains=ep.gains.tolist(), actions=ep.actions.tolist(), refusals=ep.refusals, rows=rows, diagnoses=diag)
                 write_atomic(path_of[(n, k)], json.dumps(rec) + "\n")
     records = [json.loads(path_of[nk].read_text()) for nk in todo if path_of[nk].is_file()]
@@ -422,8 +423,11 @@ def main():
     run += [] if meta["preset"] == "cpu" else ["--preset", meta["preset"]]
     run += ["--rules", meta["rules"]] if "rules" in meta else []
     run += [x for k, v in meta["fields"].items() for x in (f"--{k.replace('_', '-')}", _flag_value(v))]
-    summary = dict(command="python experiments/imagination.py " + shlex.join(run), machine=machine(),
-                   date=time.strftime("%Y-%m-%d"), **meta,
+    # where and when the episodes ran (a resumed or --summary-only run reads them from the records; records
+    # written before they carried it fall back to this process's machine and date)
+    ran = lambda key, now: "; ".join(sorted({r.get(key) or now for r in records})) or now  # noqa: E731
+    summary = dict(command="python experiments/imagination.py " + shlex.join(run), machine=ran("machine", machine()),
+                   date=ran("date", time.strftime("%Y-%m-%d")), **meta,
                    episodes=[episode_summary(r, ceilings.get(r["scene"])) for r in records])
     summary["compare"] = comparisons(summary, args.compare)
     summary["accuracy"] = pooled_accuracy(records)
