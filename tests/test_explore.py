@@ -20,6 +20,11 @@ from magijax.scene import load_scene
 from magijax.sensor import DEFAULT_MAX_RANGE_FRACTION, capture_depth, segment_hits_mesh
 
 
+# the random policy's draw compiled whole, as the episode step runs it (an op-by-op run costs a compile per
+# primitive and shape, and the tests below draw hundreds of times)
+draw = jax.jit(random_action)
+
+
 @pytest.fixture(scope="module")
 def wall_scene(tmp_path_factory):
     """A 2 m thick wall across x = 0; the agent starts at x = -2.5 looking away from it (-x)."""
@@ -160,8 +165,7 @@ def test_random_and_frontier_treat_blocking_proxies_as_obstacles():
     only_x[0] = True  # of the moves, only +x is allowed by `allowed`
     obs = np.concatenate([wall, np.full((7, 3), np.nan, np.float32)])  # the wall as obstacle points
     empty = np.full_like(obs, np.nan)  # the same shape, every row empty
-    # compiled whole, as the episode step runs them (an op-by-op run costs a compile per primitive and shape)
-    draw, head = jax.jit(random_action), jax.jit(frontier_action)
+    head = jax.jit(frontier_action)  # compiled whole, as the episode step runs it, like `draw`
     for k in range(5):
         key = jax.random.PRNGKey(k)
         assert int(draw(space, pose, clear, 0.5, key, allowed=only_x)) == 0
@@ -298,7 +302,6 @@ def test_random_action_draws_only_allowed_valid_moves():
     space, g, _ = _space_and_gaussians()
     pose = space.state((0, 0, 0, 2, 0))  # at the -x end: "-x" is illegal, y and z have one cell only
     allowed = jnp.ones(10, bool).at[6].set(False)
-    draw = jax.jit(random_action)  # 200 draws: compiled once, not 200 op-by-op runs
     drawn = {int(draw(space, pose, g, 0.0, k, allowed)) for k in jax.random.split(jax.random.PRNGKey(0), 200)}
     assert drawn == {0, 7, 8, 9}  # +x, -elev, +azim, -azim
 
