@@ -36,6 +36,7 @@ Checkpoints: `save_checkpoint` / `load_checkpoint` (msgpack weights + JSON confi
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -279,9 +280,16 @@ def init_model(cfg: OccupancyConfig, seed: int = 0) -> tuple[nnx.GraphDef, nnx.S
     return nnx.split(OccupancyNet(cfg, nnx.Rngs(seed)))
 
 
-def abstract_model(cfg: OccupancyConfig) -> tuple[nnx.GraphDef, nnx.State]:
-    """(graphdef, params as ShapeDtypeStructs), no computation."""
+@functools.lru_cache(maxsize=8)
+def _abstract_model(cfg: OccupancyConfig) -> tuple[nnx.GraphDef, nnx.State]:
     return nnx.split(nnx.eval_shape(lambda: OccupancyNet(cfg, nnx.Rngs(0))))
+
+
+def abstract_model(cfg: OccupancyConfig) -> tuple[nnx.GraphDef, nnx.State]:
+    """(graphdef, params as ShapeDtypeStructs), no computation. Traced once per config (about 1.4 s on a
+    2-core CPU, paid by every checkpoint load before); each call gets its own copy of the state's containers."""
+    graphdef, abstract = _abstract_model(cfg)
+    return graphdef, jax.tree_util.tree_map(lambda x: x, abstract)
 
 
 def count_params(params) -> int:
