@@ -202,6 +202,12 @@ def test_random_policy_takes_no_move_the_model_along_it_stops():
     assert sum(stop.sum() for stop in log) > 0 and any(0 <= a < 6 for a in taken)
 
 
+# the programs of two tests above (random with the model along its moves; greedy on carving, as into the
+# wall), which this test's batches of two run again (the shadow rule is a run-time setting); greedy on carving
+# from castle's start 0 with seed 5 takes a move the rule stops at step 6 (with seeds 0-3 at none of 12)
+SHARED = {"random": dict(seed=0, along_moves=4), "greedy": dict(seed=5, occupancy="carving")}
+
+
 def test_no_policy_takes_a_move_into_the_shadow_of_what_it_saw():
     """With ``avoid_shadow`` the agent keeps every real view's depth image (its free depth equals the true
     mesh's depth at the view's pose, cast again on the host, with no hit read as the range), and neither the
@@ -223,7 +229,7 @@ def test_no_policy_takes_a_move_into_the_shadow_of_what_it_saw():
             stop = stop_of(setup.statics, a, task.replace(avoid_shadow=np.bool_(True)))
             log.setdefault((setup.policy, setup.cfg.avoid_shadow), []).append(np.asarray(stop))
 
-    specs = [dict(scene=scene, policy=p, seed=0, avoid_shadow=v, look_first="never")
+    specs = [dict(scene=scene, policy=p, avoid_shadow=v, look_first="never", **SHARED[p])
              for p in ("random", "greedy") for v in ("always", "never")]
     eps = explore_batch(specs, 12, "tiny", probe=probe)
     for spec, ep in zip(specs, eps):
