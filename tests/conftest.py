@@ -105,13 +105,17 @@ def castle():
     return load_scene("castle_60m")
 
 
-# the files that take longest, first: xdist (--dist loadfile) hands out files in this order, so the two
-# workers start on the longest and finish together (longest first by their summed test times in a clean-clone
-# run of the whole suite on a 2-core machine, 2026-12-17: test_batch 219 s, test_planner 125,
-# test_occupancy_train 120, test_share 108, test_imagine 104, test_gain 86, test_ablate 83, test_explore 71,
-# test_splat 50, test_occupancy_backends 36; the rest under 36 s each)
-HEAVY_FIRST = ("test_batch", "test_planner", "test_occupancy_train", "test_share", "test_imagine", "test_gain",
-               "test_ablate", "test_explore", "test_splat", "test_occupancy_backends")
+# the files that take longest, first: xdist (--dist loadfile --no-loadscope-reorder) hands out files in this
+# order, so the two workers start on the longest and finish together (longest first by their summed test times
+# in a run of the whole suite on the 2-core AMD EPYC, 2026-12-18, code of 4d4f5ab: test_batch 138 s,
+# test_explore 98, test_planner 72, test_imagine 71, test_share 69, test_occupancy_train 62, test_ablate 51,
+# test_gain 40, test_splat 29, test_properties 19, test_occupancy_backends 16, test_validation 15, test_actions
+# 15, test_occupancy_model 12; the rest under 10 s each). Without --no-loadscope-reorder, xdist >= 3.8 hands
+# out the files with the most tests first (test_scene, test_validation), and the two workers' loads ended
+# 393 s against 338 s
+HEAVY_FIRST = ("test_batch", "test_explore", "test_planner", "test_imagine", "test_share", "test_occupancy_train",
+               "test_ablate", "test_gain", "test_splat", "test_properties", "test_occupancy_backends",
+               "test_validation", "test_actions", "test_occupancy_model")
 
 
 def pytest_collection_modifyitems(items):

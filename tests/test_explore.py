@@ -53,7 +53,7 @@ def test_greedy_forced_into_a_wall_is_refused_and_never_ends_inside(wall_scene):
 
 
 # (N_b, N_d) = (2, 3) with the oracle backend: the program of test_ablate's (2, 3) cell, which the
-# persistent compilation cache then serves to these tests
+# persistent compilation cache serves to whichever of the two files runs it second
 def test_episode_is_deterministic_for_a_seed():
     scene = load_scene("castle_60m")
     a = explore(scene, "magician", steps=4, seed=3, preset="tiny", occupancy="oracle", n_beams=2, horizon=3)
