@@ -1,0 +1,87 @@
+"""Where a planning step's time goes: the compiled search against its pieces, each compiled alone.
+
+    python experiments/plan_pieces.py [--scene castle_60m] [--repeats 5]
+
+The setting is experiments/speed_planner.py's (cpu preset: 20k Gaussians, 64 x 112, N_b = N_d = 10, drone
+space, its benchmark Gaussians). Rows, in this one run:
+- the compiled plan step (view cache), best and median of ``--repeats``, and the distinct views it renders;
+- `planner.view_contribution` (render + the second pass that sums d gain / d novelty per Gaussian), per view,
+  over the 100 poses of the plan's beams (`lax.map`, one view at a time as the search renders them), and
+  that times the plan's views;
+- render + `coverage_gain` alone over the same poses (what the Python-loop search calls per candidate);
+- `actions.legal_moves` for 10 beams, and `gain.mark_observed` for 10 beams: one search step's worth, and
+  that times the 10 steps.
+The pieces' sum need not be the step's time (the search's loop, cache bookkeeping and XLA's threads), but it
+shows which piece a faster search must cut. The 1-minute load is printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from magijax import Camera, load_scene
+from magijax.actions import legal_moves, scene_action_space
+from magijax.gain import coverage_gain, mark_observed
+from magijax.planner import PlannerConfig, PlanState, make_plan_step, problem, view_contribution
+from magijax.splat import DEFAULT_MODE, render
+from speed_planner import benchmark_gaussians, timed
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scene", default="castle_60m")
+    ap.add_argument("--repeats", type=int, default=5)
+    args = ap.parse_args(argv)
+    scene = load_scene(args.scene)
+    cam = Camera.from_fov(64, 112, 60.0)
+    space = scene_action_space(scene, "drone")
+    g = benchmark_gaussians(scene, 20000)
+    start = space.state(scene.start_indices[0])
+    S = scene.scale
+    d_th, tol, safety = S / 2, 0.01 * S, 0.02 * S
+    print(f"plan pieces: {scene.name}, {g.n} Gaussians, {cam.height} x {cam.width}, N_b = N_d = 10, "
+          f"A = {space.n_actions}, mode {DEFAULT_MODE}, {jax.local_device_count()} device(s), "
+          f"load {os.getloadavg()[0]:.2f}")
+    cfg = PlannerConfig(cam=cam, space=space, d_th=d_th, tolerance=tol, safety_radius=safety, max_beams=10,
+                        max_horizon=10, mode=DEFAULT_MODE)
+    state = PlanState.create(cfg, g, start)
+    step = jax.jit(make_plan_step(cfg)).lower(state).compile()
+    plan = jax.block_until_ready(step(state))
+    n_views = int(plan.n_views)
+    best, med, _ = timed(lambda: jax.block_until_ready(step(state)), args.repeats)
+    rows = [("compiled plan step (view cache)", best * 1e3, med * 1e3, f"{n_views} views")]
+
+    c2ws = jnp.asarray(np.asarray(plan.beam_c2w).reshape(-1, 4, 4))
+    k = c2ws.shape[0]
+    p = problem(g, cam, space, 10, 10, d_th, tol, safety, max_beams=10, max_horizon=10, mode=DEFAULT_MODE)
+    contrib = jax.jit(lambda cs: jax.lax.map(lambda c: view_contribution(p, c), cs))
+    plain = jax.jit(lambda cs: jax.lax.map(
+        lambda c: (lambda r: (coverage_gain(r, d_th), r.depth))(render(g, cam, c)), cs))
+    for name, fn in (("view_contribution", contrib), ("render + coverage_gain", plain)):
+        jax.block_until_ready(fn(c2ws))
+        b, m, _ = timed(lambda: jax.block_until_ready(fn(c2ws)), 3)
+        rows.append((f"{name}, per view ({k} poses)", b / k * 1e3, m / k * 1e3,
+                     f"x {n_views} views: {b / k * n_views * 1e3:.0f} ms"))
+
+    beams = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (10,) + jnp.shape(x)), start)
+    moves = jax.jit(lambda ss: jax.vmap(lambda s: legal_moves(space, s, g, safety))(ss))
+    depth = jnp.asarray(np.asarray(render(g, cam, c2ws[0]).depth))
+    mark = jax.jit(lambda cs: jax.vmap(lambda c: mark_observed(g, cam, c, depth, tol))(cs))
+    for name, fn, x in (("legal_moves, 10 beams", moves, beams), ("mark_observed, 10 beams", mark, c2ws[:10])):
+        jax.block_until_ready(fn(x))
+        b, m, _ = timed(lambda: jax.block_until_ready(fn(x)), args.repeats)
+        rows.append((name, b * 1e3, m * 1e3, f"x 10 steps: {b * 1e4:.0f} ms"))
+
+    print("\n| piece | best (ms) | median (ms) | |\n|---|---|---|---|")
+    for name, b, m, note in rows:
+        print(f"| {name} | {b:.2f} | {m:.2f} | {note} |")
+    print(f"\nload after: {os.getloadavg()[0]:.2f}")
+
+
+if __name__ == "__main__":
+    main()
