@@ -189,11 +189,14 @@ def test_ctrl_c_stops_a_grid_with_one_line_and_it_resumes(tmp_path):
     specs = tmp_path / "grid.json"
     specs.write_text(json.dumps(grid))
     out = tmp_path / "grid"
-    cmd = [sys.executable, "-m", "magijax.cli", "grid", "--specs", str(specs), "--out", str(out), "--steps", "3",
+    # `magijax grid`, with Python's Ctrl-C handler put back first: a shell's background job (CI) starts with
+    # SIGINT ignored, which the child inherits (done in the child's Python, not in a preexec_fn, which would run
+    # Python between fork and exec in a process with JAX's threads)
+    launch = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+              "from magijax.cli import main; sys.exit(main())")
+    cmd = [sys.executable, "-c", launch, "grid", "--specs", str(specs), "--out", str(out), "--steps", "3",
            "--preset", "tiny", "--batch-size", "1"]
-    # a shell's background job (CI) starts with SIGINT ignored, which the child would inherit
-    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 300
     while time.time() < deadline and not list((out / "episodes").rglob("*.json")) and proc.poll() is None:
         time.sleep(0.2)
