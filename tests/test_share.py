@@ -18,7 +18,7 @@ SHARDED = textwrap.dedent("""
     import jax
     from magijax.explore import explore, explore_batch
     assert jax.local_device_count() == 2
-    specs = [dict(scene="castle_60m", seed=s, n_beams=2, horizon=2, occupancy="oracle") for s in range(3)]
+    specs = [dict(scene="castle_60m", seed=s, n_beams=2, horizon=2, occupancy="carving") for s in range(3)]
     a = explore_batch(specs, steps=3, preset="tiny")                                # 3 episodes on 2 devices
     b = explore_batch(specs, steps=3, preset="tiny", devices=jax.local_devices()[:1])
     c = explore(**specs[1], steps=3, preset="tiny")                         # alone on 2 devices: shared
