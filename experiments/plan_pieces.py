@@ -24,12 +24,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from magijax import Camera, load_scene
-from magijax.actions import legal_moves, scene_action_space
+from magijax.actions import legal_moves
 from magijax.gain import coverage_gain, mark_observed
 from magijax.planner import PlannerConfig, PlanState, make_plan_step, problem, view_contribution
 from magijax.splat import DEFAULT_MODE, render
-from speed_planner import benchmark_gaussians, timed
+from speed_planner import benchmark_setting, timed
 
 
 def main(argv=None) -> None:
@@ -37,13 +36,7 @@ def main(argv=None) -> None:
     ap.add_argument("--scene", default="castle_60m")
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args(argv)
-    scene = load_scene(args.scene)
-    cam = Camera.from_fov(64, 112, 60.0)
-    space = scene_action_space(scene, "drone")
-    g = benchmark_gaussians(scene, 20000)
-    start = space.state(scene.start_indices[0])
-    S = scene.scale
-    d_th, tol, safety = S / 2, 0.01 * S, 0.02 * S
+    scene, cam, space, g, start, d_th, tol, safety = benchmark_setting(args.scene, 20000, 64, 112)
     print(f"plan pieces: {scene.name}, {g.n} Gaussians, {cam.height} x {cam.width}, N_b = N_d = 10, "
           f"A = {space.n_actions}, mode {DEFAULT_MODE}, {jax.local_device_count()} device(s), "
           f"load {os.getloadavg()[0]:.2f}")

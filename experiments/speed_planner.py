@@ -111,6 +111,17 @@ PLANNER_DEFAULTS = dict(scene="castle_60m", n_gaussians=20000, height=64, width=
                         planner_repeats=5, loop_repeats=2, mode=None, start=0)
 
 
+def benchmark_setting(scene_name: str, n_gaussians: int, height: int, width: int, start: int = 0):
+    """The benchmark's setting (module docstring): (scene, camera, drone space, Gaussians, start pose state,
+    d_th, tolerance, safety radius)."""
+    scene = load_scene(scene_name)
+    cam = Camera.from_fov(height, width, 60.0)
+    space = scene_action_space(scene, "drone")
+    g = benchmark_gaussians(scene, n_gaussians)
+    S = scene.scale
+    return scene, cam, space, g, space.state(scene.start_indices[start]), S / 2, 0.01 * S, 0.02 * S
+
+
 def bench_planner(args) -> list[dict]:
     """The planner section: prints the table and returns one dict per row.
 
@@ -121,13 +132,9 @@ def bench_planner(args) -> list[dict]:
     a["mode"] = a["mode"] if isinstance(a["mode"], str) else None
     from magijax.splat import DEFAULT_MODE
 
-    scene = load_scene(a["scene"])
-    cam = Camera.from_fov(a["height"], a["width"], 60.0)
-    space = scene_action_space(scene, "drone")
-    g = benchmark_gaussians(scene, a["n_gaussians"])
-    start = space.state(scene.start_indices[a["start"]])
+    scene, cam, space, g, start, d_th, tol, safety = benchmark_setting(a["scene"], a["n_gaussians"], a["height"],
+                                                                       a["width"], a["start"])
     S = scene.scale
-    d_th, tol, safety = S / 2, 0.01 * S, 0.02 * S
     mode = a["mode"] or DEFAULT_MODE
     n_beams, horizon = a["beams"], a["horizon"]
 
