@@ -8,9 +8,17 @@ space, its benchmark Gaussians). Rows, in this one run:
 - `planner.view_contribution` (render + the second pass that sums d gain / d novelty per Gaussian), per view,
   over the 100 poses of the plan's beams (`lax.map`, one view at a time as the search renders them), and
   that times the plan's views;
+- the same `view_contribution` with every novelty 0: the planner asks only for the Gaussians with novelty
+  (``only_novel``), so every chunk of the second pass is skipped and what is left is its first pass (the
+  render without the novelty image, the per-bin factors and the weights); the row above less this one is
+  the second pass;
 - render + `coverage_gain` alone over the same poses (what the Python-loop search calls per candidate);
+  these three per-view rows are timed in ``--repeats`` interleaved rounds, so that the machine's drifts in
+  speed fall on each of them alike;
 - `actions.legal_moves` for 10 beams, and `gain.mark_observed` for 10 beams: one search step's worth, and
   that times the 10 steps.
+It also prints what the plan's views hold on average (`splat.render_stats`): Gaussians in view, the cells of
+their windows, and the blocks of 16 cells the renderer walks for them (a window's last block is padded).
 The pieces' sum need not be the step's time (the search's loop, cache bookkeeping and XLA's threads), but it
 shows which piece a faster search must cut. The 1-minute load is printed.
 """
@@ -27,7 +35,7 @@ import numpy as np
 from magijax.actions import legal_moves
 from magijax.gain import coverage_gain, mark_observed
 from magijax.planner import PlannerConfig, PlanState, make_plan_step, problem, view_contribution
-from magijax.splat import DEFAULT_MODE, render
+from magijax.splat import BLOCK, DEFAULT_MODE, render, render_stats
 from speed_planner import benchmark_setting, timed
 
 
@@ -53,11 +61,22 @@ def main(argv=None) -> None:
     k = c2ws.shape[0]
     p = problem(g, cam, space, 10, 10, d_th, tol, safety, max_beams=10, max_horizon=10, mode=DEFAULT_MODE)
     contrib = jax.jit(lambda cs: jax.lax.map(lambda c: view_contribution(p, c), cs))
+    p0 = problem(g.replace(novelty=jnp.zeros_like(g.novelty)), cam, space, 10, 10, d_th, tol, safety,
+                 max_beams=10, max_horizon=10, mode=DEFAULT_MODE)
+    first = jax.jit(lambda cs: jax.lax.map(lambda c: view_contribution(p0, c), cs))
     plain = jax.jit(lambda cs: jax.lax.map(
         lambda c: (lambda r: (coverage_gain(r, d_th), r.depth))(render(g, cam, c)), cs))
-    for name, fn in (("view_contribution", contrib), ("render + coverage_gain", plain)):
+    per_view = (("view_contribution", contrib), ("view_contribution, every novelty 0 (its first pass)", first),
+                ("render + coverage_gain", plain))
+    for _, fn in per_view:
         jax.block_until_ready(fn(c2ws))
-        b, m, _ = timed(lambda: jax.block_until_ready(fn(c2ws)), 3)
+    # interleaved rounds, so that the machine's drifts in speed fall on every row alike
+    times = {name: [] for name, _ in per_view}
+    for _ in range(args.repeats):
+        for name, fn in per_view:
+            times[name].append(timed(lambda: jax.block_until_ready(fn(c2ws)), 1)[0])
+    for name, _ in per_view:
+        b, m = min(times[name]), float(np.median(times[name]))
         rows.append((f"{name}, per view ({k} poses)", b / k * 1e3, m / k * 1e3,
                      f"x {n_views} views: {b / k * n_views * 1e3:.0f} ms"))
 
@@ -70,6 +89,10 @@ def main(argv=None) -> None:
         b, m, _ = timed(lambda: jax.block_until_ready(fn(x)), args.repeats)
         rows.append((name, b * 1e3, m * 1e3, f"x 10 steps: {b * 1e4:.0f} ms"))
 
+    st = jax.jit(jax.vmap(lambda c: render_stats(g, cam, c)))(c2ws)
+    vis, cells, blocks = (float(np.mean(np.asarray(x))) for x in (st.visible, st.fragments, st.blocks))
+    print(f"per view ({k} poses): {vis:.0f} Gaussians in view, {cells:.0f} window cells, {blocks:.0f} blocks "
+          f"= {blocks * BLOCK:.0f} cells walked ({cells / (blocks * BLOCK):.0%} of them in a window)")
     print("\n| piece | best (ms) | median (ms) | |\n|---|---|---|---|")
     for name, b, m, note in rows:
         print(f"| {name} | {b:.2f} | {m:.2f} | {note} |")

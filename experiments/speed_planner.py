@@ -19,8 +19,10 @@ Rows, all measured in this one run on the same machine:
 - python loops: the authors' structure, one Python loop over steps, beams and actions, one call of the
   jitted renderer + gain per valid candidate, a host-side sort, one jitted `mark_observed` per kept beam
   (all its small jitted pieces compiled before timing). Its plan is checked against the compiled one.
-The ratio is python-loop latency / compiled latency. The 1-minute load average is printed with each row,
-because the machine is shared, and so is this process's CPU time.
+The searches are timed in interleaved rounds, one call of each per round (``--repeats`` rounds; the loops
+take part in the first ``--loop-repeats``), so that the machine's drifts in speed fall on every row alike.
+The ratio is python-loop latency / compiled latency. The 1-minute load average before and after the timing
+is printed with each row, because the machine is shared, and so is this process's CPU time.
 
 `bench_planner(args)` is the section function for experiments/speed.py's ``SECTIONS`` hook.
 """
@@ -28,6 +30,7 @@ because the machine is shared, and so is this process's CPU time.
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import platform
 import time
@@ -151,6 +154,7 @@ def bench_planner(args) -> list[dict]:
     if len(devices) > 1:
         variants.append((f"compiled plan_step, view cache, views shared over {len(devices)} host devices", True,
                          True))
+    runs = []  # (name, call, repeats, compile s, views); timed below in interleaved rounds
     for name, cache, shared in variants:
         config = PlannerConfig(cam=cam, space=space, d_th=d_th, tolerance=tol, safety_radius=safety,
                                max_beams=n_beams, max_horizon=horizon, mode=mode, view_cache=cache,
@@ -159,15 +163,12 @@ def bench_planner(args) -> list[dict]:
         fn = make_plan_step(config)
         if shared:
             fn = replicated(fn, jax.sharding.Mesh(np.array(devices), (VIEW_AXIS,)))
-        l0 = load()
         t = time.perf_counter()
         compiled = jax.jit(fn).lower(state).compile()
         compile_s = time.perf_counter() - t
-        plan = jax.block_until_ready(compiled(state))  # warm-up
-        best, med, cpu = timed(lambda: jax.block_until_ready(compiled(state)), a["planner_repeats"])
-        plans[name] = plan
-        rows.append(dict(search=name, compile_s=compile_s, best_s=best, median_s=med, cpu_s=cpu,
-                         views=int(plan.n_views), load=f"{l0} / {load()}"))
+        plans[name] = plan = jax.block_until_ready(compiled(state))  # warm-up
+        runs.append((name, functools.partial(lambda c, s: jax.block_until_ready(c(s)), compiled, state),
+                     a["planner_repeats"], compile_s, int(plan.n_views)))
 
     (_, _, _), fns = python_loop_search(g, cam, start, space, n_beams, 1, d_th, tol, safety, mode)  # compile
     result = {}
@@ -175,11 +176,20 @@ def bench_planner(args) -> list[dict]:
     def loop():
         result["out"], _ = python_loop_search(g, cam, start, space, n_beams, horizon, d_th, tol, safety, mode, fns)
 
-    l0 = load()
-    best, med, cpu = timed(loop, a["loop_repeats"])
+    loop()  # a warm-up, as each compiled search gets
     loop_actions, loop_value, renders = result["out"]
-    rows.append(dict(search="Python loops over beams x actions (authors' structure)", compile_s=None,
-                     best_s=best, median_s=med, cpu_s=cpu, views=renders, load=f"{l0} / {load()}"))
+    runs.append(("Python loops over beams x actions (authors' structure)", loop, a["loop_repeats"], None, renders))
+    # one call of each search per round, so that the machine's drifts in speed fall on every row alike
+    l0, samples = load(), {name: [] for name, *_ in runs}
+    for r in range(max(n for _, _, n, _, _ in runs)):
+        for name, call, n, _, _ in runs:
+            if r < n:
+                samples[name].append(timed(call, 1))
+    l1 = load()
+    for name, _, _, compile_s, views in runs:
+        wall = [w for w, _, _ in samples[name]]
+        rows.append(dict(search=name, compile_s=compile_s, best_s=min(wall), median_s=float(np.median(wall)),
+                         cpu_s=min(c for _, _, c in samples[name]), views=views, load=f"{l0} / {l1}"))
 
     print()
     print("| search | compile (s) | latency best (s) | latency median (s) | CPU best (s) | views rendered | "

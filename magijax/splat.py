@@ -52,9 +52,10 @@ How it runs (no tiles, static shapes, no Python loop over Gaussians or poses; do
    any weighted sum ``sum_p W(p) novelty(p)`` (W from the finished depth and alpha) is ``sum_f W(p_f) x d
    novelty(p_f) / d n_i`` over its fragments f: ``T alpha`` per cell in exact mode (kept from its ordered
    pass), ``factor(bin, p) a`` in fast mode (the bin's ``(T_start - T_end) / A``; the chunks' cells are
-   recomputed, which is cheaper than keeping them). A second pass over the same chunks sums them per
-   block (a block has one owner) into the Gaussian, with the footprint mass ``sum_f alpha_f``. This is
-   the VJP of the render in novelty, computed forward (docs/speed.md).
+   recomputed from the block owners the first pass keeps, which is cheaper than keeping the cells). A
+   second pass over the same chunks sums them per block (a block has one owner) into the Gaussian, with
+   the footprint mass ``sum_f alpha_f``. This is the VJP of the render in novelty, computed forward
+   (docs/speed.md).
 
 ``fast`` is the default (`DEFAULT_MODE`), and the planner's: its accuracy against the float64 reference
 is tested in tests/test_splat.py and measured in docs/renderer.md.
@@ -372,8 +373,9 @@ def _skippable_ys(skip: bool, needed, work, carry, dead, axes: frozenset = froze
 def _composite_fast(sc: _Screen, novelty, layout: _Layout, n: int, hw: int, width: int, n_bins: int,
                     skip: bool, axes: frozenset = frozenset(), with_novelty: bool = True, with_factor: bool = False):
     """Fast-mode images ``[hw]`` (novelty, alpha, depth), the per-bin novelty factor ``[bins, hw + 1]``
-    (`_resolve_bins`; None without ``with_factor``) and the block table (`_block_table`, for the second
-    pass, `_weights_pass`).
+    (`_resolve_bins`; None without ``with_factor``), the block table (`_block_table`) and, with
+    ``with_factor``, every chunk's block owners ``[chunks, FAST_CHUNK]`` (keys, -1 in skipped chunks): what
+    the second pass (`_weights_pass`) needs to recompute the cells without the running max again.
     ``with_novelty=False`` leaves out the novelty slab (the novelty image is then 0)."""
     size = n_bins * (hw + 1)
     steps = layout.mark.shape[-1] // FAST_CHUNK
@@ -382,33 +384,34 @@ def _composite_fast(sc: _Screen, novelty, layout: _Layout, n: int, hw: int, widt
     def step(carry, k):
         def work(carry):
             *slabs, last = carry
-            keys, _, b, slot, alpha, a = _fast_chunk(table, layout, n, width, size, k, last)
+            keys = _owners(layout.mark, k * FAST_CHUNK, FAST_CHUNK, last)
+            _, b, slot, alpha, a = _fast_chunk(table, layout, n, width, size, k, keys)
             # independent segment sums into the [bins, H*W + 1] slabs; a chunk's cells come from few
             # Gaussians, so the writes stay within a small part of each slab
             add = lambda s, x: s.at[slot].add(x.reshape(-1), mode="drop")  # noqa: E731
             A, AN, AZ = slabs
             AN = add(AN, a * b.novelty[:, None]) if with_novelty else AN
-            return add(A, a), AN, add(AZ, a * b.z[:, None]), keys[-1]
-        return _skippable(skip, k * FAST_CHUNK < layout.total, work, carry, axes), None
+            return (add(A, a), AN, add(AZ, a * b.z[:, None]), keys[-1]), (keys if with_factor else None)
+        dead = jnp.full(FAST_CHUNK, -1, jnp.int32) if with_factor else None
+        return _skippable_ys(skip, k * FAST_CHUNK < layout.total, work, carry, dead, axes)
 
     zeros = jnp.zeros(size, jnp.float32)
     init = _vary((zeros, zeros if with_novelty else jnp.zeros(n_bins, jnp.float32), zeros, jnp.int32(-1)), axes)
-    (A, AN, AZ, _), _ = jax.lax.scan(step, init, jnp.arange(steps, dtype=jnp.int32))
+    (A, AN, AZ, _), owners = jax.lax.scan(step, init, jnp.arange(steps, dtype=jnp.int32))
     A, AZ = A.reshape(n_bins, hw + 1), AZ.reshape(n_bins, hw + 1)
     AN = AN.reshape(n_bins, hw + 1) if with_novelty else jnp.zeros_like(A)
-    return (*_resolve_bins(A, AN, AZ, hw, with_factor, axes), table)
+    return (*_resolve_bins(A, AN, AZ, hw, with_factor, axes), table, owners)
 
 
-def _fast_chunk(table, layout: _Layout, n: int, width: int, size: int, k, last):
-    """Chunk ``k`` of the fast-mode buffer: (owner keys and Gaussians ``[FAST_CHUNK]``, `_Blocks`, flat slots
-    ``[FAST_CHUNK * BLOCK]``, alpha and absorbance ``[FAST_CHUNK, BLOCK]``); ``last``: the owner of the block
-    before the chunk."""
-    keys = _owners(layout.mark, k * FAST_CHUNK, FAST_CHUNK, last)
+def _fast_chunk(table, layout: _Layout, n: int, width: int, size: int, k, keys):
+    """Chunk ``k`` of the fast-mode buffer, its blocks owned by ``keys [FAST_CHUNK]`` (`_owners`): (owner
+    Gaussians ``[FAST_CHUNK]``, `_Blocks`, flat slots ``[FAST_CHUNK * BLOCK]``, alpha and absorbance
+    ``[FAST_CHUNK, BLOCK]``)."""
     gid = jnp.where(keys >= 0, keys % n, 0)
     blk = k * FAST_CHUNK + jnp.arange(FAST_CHUNK, dtype=jnp.int32)
     b = _gather_blocks(table, layout, gid, blk)
     slot, alpha = _cells(b, width, size)  # the dead slot `size` is dropped by the sums
-    return keys, gid, b, slot.reshape(-1), alpha, _absorbance(alpha)
+    return gid, b, slot.reshape(-1), alpha, _absorbance(alpha)
 
 
 def _resolve_bins(A, AN, AZ, hw: int, with_factor: bool = False, axes: frozenset = frozenset()):
@@ -481,33 +484,32 @@ def _composite_exact(sc: _Screen, novelty, layout: _Layout, ranked, hw: int, wid
     return nov[:hw], 1.0 - jnp.exp(log_t[:hw]), dep[:hw], cells
 
 
-def _weights_pass(chunk_cells, pass_last, steps: int, per_step: int, q, n: int, total, skip: bool,
+def _lane_sums(x):
+    """``[M, BLOCK] -> [M]``: each block's sum over its lanes, as a matrix-vector product (XLA:CPU's reduce
+    of a short minor axis was the slower form here: docs/notes/2026-12-18-the-second-pass.md)."""
+    return x @ jnp.ones(x.shape[-1], x.dtype)
+
+
+def _weights_pass(chunk_cells, steps: int, per_step: int, q, n: int, total, skip: bool,
                   axes: frozenset, needed=None):
     """Second pass of `render_contributions`: per Gaussian ``(sum_f q[slot_f] v_f, sum_f alpha_f)`` ``[N]``
     over its fragments f, ``steps`` chunks of ``per_step`` blocks (the chunks past ``total`` blocks skipped,
     and with ``needed [steps]`` those it marks False, `_needed_chunks`).
-    ``chunk_cells(k, last) -> (slot, v [M, BLOCK], alpha [M, BLOCK], owners [M], last)`` gives chunk k's
-    cells (fast mode recomputes them, with ``last`` the owner carried between chunks; exact mode reads the
-    kept ones); ``v`` is absorbance (fast) or ``T alpha`` (exact); ``q`` is the flat per-slot factor, 0 at
-    the dead slot. A skipped chunk still passes its owners on (``pass_last(k, last)``), so the next chunk's
-    first blocks keep theirs."""
+    ``chunk_cells(k) -> (slot, v [M, BLOCK], alpha [M, BLOCK], owners [M])`` gives chunk k's cells (fast
+    mode recomputes them from the owners its first pass kept; exact mode reads the kept cells); ``v`` is
+    absorbance (fast) or ``T alpha`` (exact); ``q`` is the flat per-slot factor, 0 at the dead slot."""
     def step(carry, k):
         def work(carry):
-            w, f, last = carry
-            slot, v, alpha, gid, last = chunk_cells(k, last)
-            wb = jnp.sum(q[slot].reshape(v.shape) * v, axis=-1)  # a block's cells have one owner
-            return w.at[gid].add(wb), f.at[gid].add(jnp.sum(alpha, axis=-1)), last
+            w, f = carry
+            slot, v, alpha, gid = chunk_cells(k)
+            wb = _lane_sums(q[slot].reshape(v.shape) * v)  # a block's cells have one owner
+            return w.at[gid].add(wb), f.at[gid].add(_lane_sums(alpha))
 
-        def idle(carry):
-            w, f, last = carry
-            return w, f, pass_last(k, last)
-        if not skip:
-            return work(carry), None
         live = (k * per_step < total) if needed is None else (k * per_step < total) & needed[k]
-        return jax.lax.cond(live, lambda c: _vary(work(c), axes), lambda c: _vary(idle(c), axes), carry), None
+        return _skippable(skip, live, work, carry, axes), None
 
     zeros = jnp.zeros(n, jnp.float32)
-    (w, f, _), _ = jax.lax.scan(step, _vary((zeros, zeros, jnp.int32(-1)), axes), jnp.arange(steps, dtype=jnp.int32))
+    (w, f), _ = jax.lax.scan(step, _vary((zeros, zeros), axes), jnp.arange(steps, dtype=jnp.int32))
     return w, f
 
 
@@ -551,8 +553,8 @@ def _render_view(cfg: _Config, skip: bool, g, cam: Camera, c2w) -> Render:
 
 
 def _view(cfg: _Config, skip: bool, g, cam: Camera, c2w, keep: bool = False, with_novelty: bool = True):
-    """(`Render`, what the second pass of `_contrib_view` needs: (block table or kept cells, layout, novelty
-    factor or None, shard_map axes); None without ``keep``)."""
+    """(`Render`, what the second pass of `_contrib_view` needs: (block table and chunk owners, or kept cells;
+    layout; novelty factor or None; shard_map axes; blocks per Gaussian); None without ``keep``)."""
     n = g.means.shape[-2]
     c, max_blocks = _capacities(cam, n, cfg.max_visible, cfg.max_fragments)
     hw = cam.height * cam.width
@@ -561,9 +563,9 @@ def _view(cfg: _Config, skip: bool, g, cam: Camera, c2w, keep: bool = False, wit
     sc = _screen(g, cam, c2w, cfg.near)
     if cfg.mode == "fast":
         layout, _ = _fast_layout(sc, max_blocks, cfg.n_bins, hw, skip, axes)
-        nov, alpha, depth, factor, table = _composite_fast(sc, g.novelty, layout, n, hw, cam.width, cfg.n_bins,
-                                                           skip, axes, with_novelty, keep)
-        extra = (table, layout, factor, axes, sc.blocks)
+        nov, alpha, depth, factor, table, owners = _composite_fast(sc, g.novelty, layout, n, hw, cam.width,
+                                                                   cfg.n_bins, skip, axes, with_novelty, keep)
+        extra = ((table, owners), layout, factor, axes, sc.blocks)
     else:
         layout, ranked, _ = _exact_layout(sc, c, max_blocks)
         nov, alpha, depth, cells = _composite_exact(sc, g.novelty, layout, ranked, hw, cam.width, skip, axes, keep)
@@ -591,8 +593,9 @@ class Contributions(NamedTuple):
 def _contrib_view(cfg: _Config, weights, skip: bool, g, cam: Camera, c2w, weight_args) -> Contributions:
     """One view's `Contributions`: the render, the pixel weights ``W = weights(render, weight_args)`` read
     off its finished images, and a second pass that sums ``W x d novelty / d n`` per fragment into its
-    Gaussian (fast: the chunks' cells are recomputed, cheaper than storing them; exact: the render keeps
-    each cell's ``T alpha``, which only its depth-ordered pass knows)."""
+    Gaussian (fast: the chunks' cells are recomputed from the block owners the render kept, cheaper than
+    storing the cells; exact: the render keeps each cell's ``T alpha``, which only its depth-ordered pass
+    knows)."""
     n = g.means.shape[-2]
     r, (data, layout, factor, axes, nblk) = _view(cfg, skip, g, cam, c2w, keep=True,
                                                   with_novelty=cfg.mode != "fast")
@@ -601,26 +604,21 @@ def _contrib_view(cfg: _Config, weights, skip: bool, g, cam: Camera, c2w, weight
         per_bin = factor * jnp.concatenate([w, jnp.zeros(1, jnp.float32)])[None, :]
         q = jnp.concatenate([per_bin.reshape(-1), jnp.zeros(1, jnp.float32)])
 
-        def chunk_cells(k, last):
-            keys, gid, _, slot, alpha, a = _fast_chunk(data, layout, n, cam.width, q.shape[0] - 1, k, last)
-            return slot, a, alpha, gid, keys[-1]
+        table, owners = data
 
-        def pass_last(k, last):  # the owner after chunk k: the last Gaussian starting in it, or the one before
-            return jnp.maximum(last, jnp.max(jax.lax.dynamic_slice_in_dim(layout.mark, k * FAST_CHUNK, FAST_CHUNK)))
+        def chunk_cells(k):
+            gid, _, slot, alpha, a = _fast_chunk(table, layout, n, cam.width, q.shape[0] - 1, k, owners[k])
+            return slot, a, alpha, gid
         steps, per_step = layout.mark.shape[-1] // FAST_CHUNK, FAST_CHUNK
     else:  # W(p) per pixel; the dead slot is hw
         q = jnp.concatenate([w, jnp.zeros(1, jnp.float32)])
 
-        def chunk_cells(k, last):
-            return (*(x[k] for x in data), last)
-
-        def pass_last(k, last):  # exact mode keeps each cell's owner
-            return last
+        def chunk_cells(k):
+            return tuple(x[k] for x in data)
         steps, per_step = data[0].shape[0], EXACT_CHUNK
     need = jnp.asarray(g.novelty, jnp.float32) > 0 if cfg.only_novel else None
     needed = None if need is None else _needed_chunks(layout.start, nblk, need, per_step, steps)
-    weighted, footprint = _weights_pass(chunk_cells, pass_last, steps, per_step, q, n, layout.total, skip, axes,
-                                        needed)
+    weighted, footprint = _weights_pass(chunk_cells, steps, per_step, q, n, layout.total, skip, axes, needed)
     if need is not None:
         weighted, footprint = jnp.where(need, weighted, 0.0), jnp.where(need, footprint, 0.0)
     return Contributions(render=r, weighted=weighted, footprint=footprint)
