@@ -182,7 +182,9 @@ def episode_rows(path) -> list[dict]:
 def compare_with(ours, spec: str) -> dict:
     """Paired differences (pp) of the episodes ``ours`` against the same (scene, start, seed) episodes of
     ``spec = "FILE:POLICY"`` (the policy's rows of that result file, `episode_rows`): pairs, AUC and final
-    coverage ± std, how many of ours have the higher AUC, and the means of their matched episodes."""
+    coverage ± std, how many of ours have the higher AUC, the means of their matched episodes, and how many
+    pairs have the same coverage after every step (``same_curve``; None when a side has no curves, as an
+    imagination.py summary): the number that says whether a change left the episodes as they were."""
     path, _, policy = spec.rpartition(":")
     theirs = select(episode_rows(path), policy=policy)
     auc, fin = paired(ours, theirs, "auc"), paired(ours, theirs, "final_coverage")
@@ -190,20 +192,25 @@ def compare_with(ours, spec: str) -> dict:
         raise ValueError(f"{spec}: no {policy} episode of these scenes and starts")
     keys = {_key(r) for r in ours}
     matched = [r for r in theirs if _key(r) in keys]
+    curves = {_key(r): r.get("coverage") for r in matched}
+    pairs = [(r.get("coverage"), curves[_key(r)]) for r in ours if _key(r) in curves]
+    same = (None if any(a is None or b is None for a, b in pairs) else
+            int(sum(list(a) == list(b) for a, b in pairs)))
     return dict(against=spec, pairs=auc["n"], auc_pp=100 * auc["mean"], auc_sd=100 * auc["std"],
                 final_pp=100 * fin["mean"], final_sd=100 * fin["std"], higher_auc=auc["wins"],
                 theirs_auc=float(np.mean([r["auc"] for r in matched])),
-                theirs_final=float(np.mean([r["final_coverage"] for r in matched])))
+                theirs_final=float(np.mean([r["final_coverage"] for r in matched])), same_curve=same)
 
 
 def compare_table(comparisons, who: str = "this run") -> str:
     """Markdown of `compare_with` results, one row each."""
-    lines = [f"| against | pairs | their AUC / final | AUC (pp) | final coverage (pp) | {who} higher AUC |",
-             "|---|---|---|---|---|---|"]
+    lines = [f"| against | pairs | their AUC / final | AUC (pp) | final coverage (pp) | {who} higher AUC | "
+             "same coverage at every step |", "|---|---|---|---|---|---|---|"]
     for c in comparisons:
+        same = "-" if c.get("same_curve") is None else f"{c['same_curve']} of {c['pairs']}"
         lines.append(f"| {c['against']} | {c['pairs']} | {c['theirs_auc']:.3f} / {c['theirs_final']:.3f} | "
                      f"{c['auc_pp']:+.1f} ± {c['auc_sd']:.1f} | {c['final_pp']:+.1f} ± {c['final_sd']:.1f} | "
-                     f"{c['higher_auc']} of {c['pairs']} |")
+                     f"{c['higher_auc']} of {c['pairs']} | {same} |")
     return "\n".join(lines)
 
 

@@ -90,8 +90,10 @@ def test_comparison_against_result_files_of_both_kinds(tmp_path):
     """`summary.compare_with` pairs episodes with a grid result file and with an imagination.py summary (its
     ``final`` read as final coverage, seed = start); only the same (scene, start, seed) count."""
     from magijax.summary import compare_table, compare_with
-    ours = [dict(scene="a", start=k, seed=k, policy="magician", auc=0.5 + 0.1 * k, final_coverage=0.8) for k in (0, 1)]
-    grid = [dict(r, auc=r["auc"] - 0.02, final_coverage=0.7) for r in ours] + [dict(ours[0], scene="b", auc=0.0)]
+    ours = [dict(scene="a", start=k, seed=k, policy="magician", auc=0.5 + 0.1 * k, final_coverage=0.8,
+                 coverage=[0.3, 0.8]) for k in (0, 1)]
+    grid = [dict(r, auc=r["auc"] - 0.02, final_coverage=0.7, coverage=[0.3, 0.8 - 0.1 * k])
+            for k, r in enumerate(ours)] + [dict(ours[0], scene="b", auc=0.0)]
     save_results(tmp_path / "grid.json", grid, {"command": "x"})
     probe = {"policy": "magician", "episodes": [dict(scene="a", start=1, final=0.9, auc=0.7, stall_steps=0)]}
     (tmp_path / "probe.json").write_text(json.dumps(probe))
@@ -100,7 +102,9 @@ def test_comparison_against_result_files_of_both_kinds(tmp_path):
     assert np.isclose(c["theirs_auc"], 0.53) and np.isclose(c["theirs_final"], 0.7)
     c2 = compare_with(ours, f"{tmp_path / 'probe.json'}:magician")
     assert c2["pairs"] == 1 and np.isclose(c2["auc_pp"], -10.0) and np.isclose(c2["final_pp"], -10.0)
-    assert "| 2 | 0.530 / 0.700 | +2.0 ± 0.0 | +10.0 ± 0.0 | 2 of 2 |" in compare_table([c])
+    assert c["same_curve"] == 1 and c2["same_curve"] is None  # start 0's curve is the same; a summary has none
+    assert "| 2 | 0.530 / 0.700 | +2.0 ± 0.0 | +10.0 ± 0.0 | 2 of 2 | 1 of 2 |" in compare_table([c])
+    assert compare_table([c2]).endswith("| 0 of 1 | - |")
     with pytest.raises(ValueError, match="no greedy episode"):
         compare_with(ours, f"{tmp_path / 'grid.json'}:greedy")
 
