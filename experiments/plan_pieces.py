@@ -26,6 +26,7 @@ shows which piece a faster search must cut. The 1-minute load is printed.
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 
 import jax
@@ -36,7 +37,7 @@ from magijax.actions import legal_moves
 from magijax.gain import coverage_gain, mark_observed
 from magijax.planner import PlannerConfig, PlanState, make_plan_step, problem, view_contribution
 from magijax.splat import BLOCK, DEFAULT_MODE, render, render_stats
-from speed_planner import benchmark_setting, timed
+from speed_planner import benchmark_setting, timed, timed_rounds
 
 
 def main(argv=None) -> None:
@@ -70,13 +71,10 @@ def main(argv=None) -> None:
                 ("render + coverage_gain", plain))
     for _, fn in per_view:
         jax.block_until_ready(fn(c2ws))
-    # interleaved rounds, so that the machine's drifts in speed fall on every row alike
-    times = {name: [] for name, _ in per_view}
-    for _ in range(args.repeats):
-        for name, fn in per_view:
-            times[name].append(timed(lambda: jax.block_until_ready(fn(c2ws)), 1)[0])
+    times = timed_rounds([(name, functools.partial(lambda f: jax.block_until_ready(f(c2ws)), fn), args.repeats)
+                          for name, fn in per_view])
     for name, _ in per_view:
-        b, m = min(times[name]), float(np.median(times[name]))
+        b, m, _ = times[name]
         rows.append((f"{name}, per view ({k} poses)", b / k * 1e3, m / k * 1e3,
                      f"x {n_views} views: {b / k * n_views * 1e3:.0f} ms"))
 

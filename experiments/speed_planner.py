@@ -110,6 +110,19 @@ def timed(fn, repeats):
     return min(wall), float(np.median(wall)), min(cpu)
 
 
+def timed_rounds(calls) -> dict:
+    """`timed` for several functions in interleaved rounds, one call of each per round, so that the machine's
+    drifts in speed fall on each alike. ``calls``: ``(name, fn, repeats)``; a function takes part in the first
+    ``repeats`` rounds. Returns ``{name: (best wall s, median wall s, best CPU s)}``."""
+    samples = {name: [] for name, _, _ in calls}
+    for r in range(max(n for _, _, n in calls)):
+        for name, fn, n in calls:
+            if r < n:
+                samples[name].append(timed(fn, 1))
+    return {name: (min(w for w, _, _ in got), float(np.median([w for w, _, _ in got])), min(c for _, _, c in got))
+            for name, got in samples.items()}
+
+
 PLANNER_DEFAULTS = dict(scene="castle_60m", n_gaussians=20000, height=64, width=112, beams=10, horizon=10,
                         planner_repeats=5, loop_repeats=2, mode=None, start=0)
 
@@ -179,17 +192,13 @@ def bench_planner(args) -> list[dict]:
     loop()  # a warm-up, as each compiled search gets
     loop_actions, loop_value, renders = result["out"]
     runs.append(("Python loops over beams x actions (authors' structure)", loop, a["loop_repeats"], None, renders))
-    # one call of each search per round, so that the machine's drifts in speed fall on every row alike
-    l0, samples = load(), {name: [] for name, *_ in runs}
-    for r in range(max(n for _, _, n, _, _ in runs)):
-        for name, call, n, _, _ in runs:
-            if r < n:
-                samples[name].append(timed(call, 1))
+    l0 = load()
+    times = timed_rounds([(name, call, n) for name, call, n, _, _ in runs])
     l1 = load()
     for name, _, _, compile_s, views in runs:
-        wall = [w for w, _, _ in samples[name]]
-        rows.append(dict(search=name, compile_s=compile_s, best_s=min(wall), median_s=float(np.median(wall)),
-                         cpu_s=min(c for _, _, c in samples[name]), views=views, load=f"{l0} / {l1}"))
+        best, med, cpu = times[name]
+        rows.append(dict(search=name, compile_s=compile_s, best_s=best, median_s=med, cpu_s=cpu, views=views,
+                         load=f"{l0} / {l1}"))
 
     print()
     print("| search | compile (s) | latency best (s) | latency median (s) | CPU best (s) | views rendered | "
