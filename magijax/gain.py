@@ -56,7 +56,7 @@ def novelty_contribution(g, cam: Camera, c2w, pixel_weights, weight_args=None, *
     render's novelty image is 0 (not computed); its alpha and depth are `render`'s.
     """
     out = render_contributions(g, cam, jnp.asarray(c2w, jnp.float32), pixel_weights, weight_args, mode=mode,
-                               near=near, **render_options)
+                               near=near, footprint=False, **render_options)
     return out.weighted, out.render
 
 

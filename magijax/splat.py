@@ -51,10 +51,13 @@ How it runs (no tiles, static shapes, no Python loop over Gaussians or poses; do
 6. Contributions (`render_contributions`). The novelty image is linear in novelty, so what Gaussian i gives
    any weighted sum ``sum_p W(p) novelty(p)`` (W from the finished depth and alpha) is ``sum_f W(p_f) x d
    novelty(p_f) / d n_i`` over its fragments f: ``T alpha`` per cell in exact mode (kept from its ordered
-   pass), ``factor(bin, p) a`` in fast mode (the bin's ``(T_start - T_end) / A``; the chunks' cells are
-   recomputed from the block owners the first pass keeps, which is cheaper than keeping the cells). A
-   second pass over the same chunks sums them per block (a block has one owner) into the Gaussian, with
-   the footprint mass ``sum_f alpha_f``. This is the VJP of the render in novelty, computed forward
+   pass), ``factor(bin, p) a`` in fast mode (the bin's ``(T_start - T_end) / A``). Without the footprint
+   (``footprint=False``, the planner's call), fast mode keeps the cells (slot, absorbance) of the first
+   FAST_KEEP chunks where views run one at a time (unbatched, and on CPU); the other chunks' cells, and
+   all of them with the footprint or under a plain vmap (GPU, which would hold every view's cells at
+   once), are recomputed from the block owners the first pass keeps. A second pass over the same chunks
+   sums them per block (a block has one owner) into the Gaussian, with the footprint mass ``sum_f
+   alpha_f`` unless it is left out. This is the VJP of the render in novelty, computed forward
    (docs/speed.md).
 
 ``fast`` is the default (`DEFAULT_MODE`), and the planner's: its accuracy against the float64 reference
@@ -81,6 +84,7 @@ MODES = ("fast", "exact")
 DEFAULT_MODE = "fast"
 DEFAULT_BINS = 24
 FAST_CHUNK = 1024  # fast mode: blocks per scan step (16384 cells)
+FAST_KEEP = 8      # fast mode, unbatched or CPU: chunks whose cells the render keeps for the contributions
 EXACT_CHUNK = 128  # exact mode: blocks per skippable chunk of scan steps
 EXACT_UNROLL = 1   # exact mode: scan steps per loop iteration (2 brings the carry copies back)
 
@@ -371,17 +375,21 @@ def _skippable_ys(skip: bool, needed, work, carry, dead, axes: frozenset = froze
 
 
 def _composite_fast(sc: _Screen, novelty, layout: _Layout, n: int, hw: int, width: int, n_bins: int,
-                    skip: bool, axes: frozenset = frozenset(), with_novelty: bool = True, with_factor: bool = False):
+                    skip: bool, axes: frozenset = frozenset(), with_novelty: bool = True, with_factor: bool = False,
+                    keep: int = 0):
     """Fast-mode images ``[hw]`` (novelty, alpha, depth), the per-bin novelty factor ``[bins, hw + 1]``
     (`_resolve_bins`; None without ``with_factor``), the block table (`_block_table`) and, with
-    ``with_factor``, every chunk's block owners ``[chunks, FAST_CHUNK]`` (keys, -1 in skipped chunks): what
-    the second pass (`_weights_pass`) needs to recompute the cells without the running max again.
+    ``with_factor``, what the second pass (`_weights_pass`) needs: every chunk's block owners ``[chunks,
+    FAST_CHUNK]`` (keys, -1 in skipped chunks) and the cells (flat slots ``[keep, FAST_CHUNK * BLOCK]``,
+    absorbance ``[keep, FAST_CHUNK, BLOCK]``; dead in skipped chunks) of the first ``keep`` chunks, so that
+    it reads those and recomputes the others' from their owners without the running max again.
     ``with_novelty=False`` leaves out the novelty slab (the novelty image is then 0)."""
     size = n_bins * (hw + 1)
     steps = layout.mark.shape[-1] // FAST_CHUNK
+    keep = min(keep, steps) if with_factor else 0
     table = _block_table(sc, novelty, layout, width)
 
-    def step(carry, k):
+    def step(carry, k, emit: bool):
         def work(carry):
             *slabs, last = carry
             keys = _owners(layout.mark, k * FAST_CHUNK, FAST_CHUNK, last)
@@ -391,16 +399,25 @@ def _composite_fast(sc: _Screen, novelty, layout: _Layout, n: int, hw: int, widt
             add = lambda s, x: s.at[slot].add(x.reshape(-1), mode="drop")  # noqa: E731
             A, AN, AZ = slabs
             AN = add(AN, a * b.novelty[:, None]) if with_novelty else AN
-            return (add(A, a), AN, add(AZ, a * b.z[:, None]), keys[-1]), (keys if with_factor else None)
-        dead = jnp.full(FAST_CHUNK, -1, jnp.int32) if with_factor else None
+            ys = (keys if with_factor else None, (slot, a) if emit else None)
+            return (add(A, a), AN, add(AZ, a * b.z[:, None]), keys[-1]), ys
+        dead = (jnp.full(FAST_CHUNK, -1, jnp.int32) if with_factor else None,
+                (jnp.full(FAST_CHUNK * BLOCK, size, jnp.int32), jnp.zeros((FAST_CHUNK, BLOCK), jnp.float32))
+                if emit else None)
         return _skippable_ys(skip, k * FAST_CHUNK < layout.total, work, carry, dead, axes)
 
     zeros = jnp.zeros(size, jnp.float32)
-    init = _vary((zeros, zeros if with_novelty else jnp.zeros(n_bins, jnp.float32), zeros, jnp.int32(-1)), axes)
-    (A, AN, AZ, _), owners = jax.lax.scan(step, init, jnp.arange(steps, dtype=jnp.int32))
+    carry = _vary((zeros, zeros if with_novelty else jnp.zeros(n_bins, jnp.float32), zeros, jnp.int32(-1)), axes)
+    # the first `keep` chunks emit their cells, the others do not: two scans, one carry
+    carry, (owners, cells) = jax.lax.scan(functools.partial(step, emit=True), carry,
+                                          jnp.arange(keep, dtype=jnp.int32))
+    carry, (rest, _) = jax.lax.scan(functools.partial(step, emit=False), carry,
+                                    jnp.arange(keep, steps, dtype=jnp.int32))
+    A, AN, AZ, _ = carry
     A, AZ = A.reshape(n_bins, hw + 1), AZ.reshape(n_bins, hw + 1)
     AN = AN.reshape(n_bins, hw + 1) if with_novelty else jnp.zeros_like(A)
-    return (*_resolve_bins(A, AN, AZ, hw, with_factor, axes), table, owners)
+    kept = (jnp.concatenate([owners, rest]), cells, keep) if with_factor else None
+    return (*_resolve_bins(A, AN, AZ, hw, with_factor, axes), table, kept)
 
 
 def _fast_chunk(table, layout: _Layout, n: int, width: int, size: int, k, keys):
@@ -490,27 +507,29 @@ def _lane_sums(x):
     return x @ jnp.ones(x.shape[-1], x.dtype)
 
 
-def _weights_pass(chunk_cells, steps: int, per_step: int, q, n: int, total, skip: bool,
-                  axes: frozenset, needed=None):
+def _weights_pass(phases, live, q, n: int, skip: bool, axes: frozenset, with_footprint: bool = True):
     """Second pass of `render_contributions`: per Gaussian ``(sum_f q[slot_f] v_f, sum_f alpha_f)`` ``[N]``
-    over its fragments f, ``steps`` chunks of ``per_step`` blocks (the chunks past ``total`` blocks skipped,
-    and with ``needed [steps]`` those it marks False, `_needed_chunks`).
-    ``chunk_cells(k) -> (slot, v [M, BLOCK], alpha [M, BLOCK], owners [M])`` gives chunk k's cells (fast
-    mode recomputes them from the owners its first pass kept; exact mode reads the kept cells); ``v`` is
-    absorbance (fast) or ``T alpha`` (exact); ``q`` is the flat per-slot factor, 0 at the dead slot."""
-    def step(carry, k):
+    over its fragments f (the second 0 without ``with_footprint``). ``phases``: ``(first, stop,
+    chunk_cells)``, one scan over the chunks ``first .. stop - 1`` each, where ``chunk_cells(k) -> (slot, v
+    [M, BLOCK], alpha [M, BLOCK], owners [M])`` gives chunk k's cells (fast mode: kept by the render, or
+    recomputed from the block owners it kept; exact mode: kept). ``live [chunks]`` marks the chunks to walk
+    (the others are skipped). ``v`` is absorbance (fast) or ``T alpha`` (exact); ``q`` is the flat per-slot
+    factor, 0 at the dead slot."""
+    def step(chunk_cells, carry, k):
         def work(carry):
             w, f = carry
             slot, v, alpha, gid = chunk_cells(k)
-            wb = _lane_sums(q[slot].reshape(v.shape) * v)  # a block's cells have one owner
-            return w.at[gid].add(wb), f.at[gid].add(_lane_sums(alpha))
-
-        live = (k * per_step < total) if needed is None else (k * per_step < total) & needed[k]
-        return _skippable(skip, live, work, carry, axes), None
+            w = w.at[gid].add(_lane_sums(q[slot].reshape(v.shape) * v))  # a block's cells have one owner
+            return w, (f.at[gid].add(_lane_sums(alpha)) if with_footprint else f)
+        return _skippable(skip, live[k], work, carry, axes), None
 
     zeros = jnp.zeros(n, jnp.float32)
-    (w, f), _ = jax.lax.scan(step, _vary((zeros, zeros), axes), jnp.arange(steps, dtype=jnp.int32))
-    return w, f
+    carry = _vary((zeros, zeros), axes)
+    for first, stop, chunk_cells in phases:
+        if stop > first:  # an empty phase would still trace its chunk_cells
+            carry, _ = jax.lax.scan(functools.partial(step, chunk_cells), carry,
+                                    jnp.arange(first, stop, dtype=jnp.int32))
+    return carry
 
 
 def _needed_chunks(start, nblk, need, per_step: int, steps: int) -> jax.Array:
@@ -535,6 +554,7 @@ class _Config(NamedTuple):
     n_bins: int
     cpu_map: bool = True  # False: plain vmap on every platform (tests use it to cover the GPU path)
     only_novel: bool = False  # render_contributions: only for the Gaussians with novelty > 0
+    footprint: bool = True  # render_contributions: the footprint mass too
 
 
 def _capacities(cam: Camera, n: int, max_visible, max_fragments):
@@ -563,9 +583,15 @@ def _view(cfg: _Config, skip: bool, g, cam: Camera, c2w, keep: bool = False, wit
     sc = _screen(g, cam, c2w, cfg.near)
     if cfg.mode == "fast":
         layout, _ = _fast_layout(sc, max_blocks, cfg.n_bins, hw, skip, axes)
-        nov, alpha, depth, factor, table, owners = _composite_fast(sc, g.novelty, layout, n, hw, cam.width,
-                                                                   cfg.n_bins, skip, axes, with_novelty, keep)
-        extra = ((table, owners), layout, factor, axes, sc.blocks)
+        # cells are kept where views run one at a time (skip; a plain vmap, on GPU, would hold every view's
+        # at once) and only for the weighted sums: with the footprint the second pass recomputes them all,
+        # since alpha kept as well made the render's images differ from `render`'s in the last bit
+        # (unoptimised XLA:CPU builds)
+        kept_chunks = FAST_KEEP if skip and not cfg.footprint else 0
+        nov, alpha, depth, factor, table, kept = _composite_fast(sc, g.novelty, layout, n, hw, cam.width,
+                                                                 cfg.n_bins, skip, axes, with_novelty, keep,
+                                                                 kept_chunks)
+        extra = ((table, kept), layout, factor, axes, sc.blocks)
     else:
         layout, ranked, _ = _exact_layout(sc, c, max_blocks)
         nov, alpha, depth, cells = _composite_exact(sc, g.novelty, layout, ranked, hw, cam.width, skip, axes, keep)
@@ -593,32 +619,39 @@ class Contributions(NamedTuple):
 def _contrib_view(cfg: _Config, weights, skip: bool, g, cam: Camera, c2w, weight_args) -> Contributions:
     """One view's `Contributions`: the render, the pixel weights ``W = weights(render, weight_args)`` read
     off its finished images, and a second pass that sums ``W x d novelty / d n`` per fragment into its
-    Gaussian (fast: the chunks' cells are recomputed from the block owners the render kept, cheaper than
-    storing the cells; exact: the render keeps each cell's ``T alpha``, which only its depth-ordered pass
-    knows)."""
+    Gaussian (fast: without the footprint the render keeps the cells of its first FAST_KEEP chunks, and the
+    other chunks' cells are recomputed from the block owners it kept; exact: the render keeps each cell's
+    ``T alpha``, which only its depth-ordered pass knows)."""
     n = g.means.shape[-2]
-    r, (data, layout, factor, axes, nblk) = _view(cfg, skip, g, cam, c2w, keep=True,
-                                                  with_novelty=cfg.mode != "fast")
+    r, (data, layout, factor, axes, nblk) = _view(cfg, skip, g, cam, c2w, keep=True, with_novelty=cfg.mode != "fast")
     w = jnp.asarray(weights(r, weight_args), jnp.float32).reshape(-1)
     if cfg.mode == "fast":  # factor(bin, p) W(p) per slot; the dead slot is bins (hw + 1)
         per_bin = factor * jnp.concatenate([w, jnp.zeros(1, jnp.float32)])[None, :]
         q = jnp.concatenate([per_bin.reshape(-1), jnp.zeros(1, jnp.float32)])
 
-        table, owners = data
+        table, (owners, cells, n_kept) = data
+        steps, per_step = layout.mark.shape[-1] // FAST_CHUNK, FAST_CHUNK
 
-        def chunk_cells(k):
+        def recomputed(k):
             gid, _, slot, alpha, a = _fast_chunk(table, layout, n, cam.width, q.shape[0] - 1, k, owners[k])
             return slot, a, alpha, gid
-        steps, per_step = layout.mark.shape[-1] // FAST_CHUNK, FAST_CHUNK
+
+        def kept(k):  # without the footprint (which alone needs alpha)
+            keys = owners[k]
+            return cells[0][k], cells[1][k], None, jnp.where(keys >= 0, keys % n, 0)
+        phases = [(0, n_kept, kept), (n_kept, steps, recomputed)]
     else:  # W(p) per pixel; the dead slot is hw
         q = jnp.concatenate([w, jnp.zeros(1, jnp.float32)])
 
         def chunk_cells(k):
             return tuple(x[k] for x in data)
         steps, per_step = data[0].shape[0], EXACT_CHUNK
+        phases = [(0, steps, chunk_cells)]
     need = jnp.asarray(g.novelty, jnp.float32) > 0 if cfg.only_novel else None
-    needed = None if need is None else _needed_chunks(layout.start, nblk, need, per_step, steps)
-    weighted, footprint = _weights_pass(chunk_cells, steps, per_step, q, n, layout.total, skip, axes, needed)
+    live = jnp.arange(steps, dtype=jnp.int32) * per_step < layout.total
+    if need is not None:
+        live = live & _needed_chunks(layout.start, nblk, need, per_step, steps)
+    weighted, footprint = _weights_pass(phases, live, q, n, skip, axes, cfg.footprint)
     if need is not None:
         weighted, footprint = jnp.where(need, weighted, 0.0), jnp.where(need, footprint, 0.0)
     return Contributions(render=r, weighted=weighted, footprint=footprint)
@@ -734,7 +767,8 @@ def render(g, cam: Camera, c2w, mode: str = DEFAULT_MODE, *, near: float = NEAR,
 
 def render_contributions(g, cam: Camera, c2w, weights, weight_args=None, mode: str = DEFAULT_MODE, *,
                          near: float = NEAR, max_visible: int | None = None, max_fragments: int | None = None,
-                         n_bins: int = DEFAULT_BINS, only_novel: bool = False) -> Contributions:
+                         n_bins: int = DEFAULT_BINS, only_novel: bool = False,
+                         footprint: bool = True) -> Contributions:
     """Render view ``c2w [4, 4]`` and what each Gaussian gives it (`Contributions`), in one forward pass.
 
     The novelty image is linear in the Gaussians' novelty ``n``, and ``W = weights(render, weight_args)
@@ -756,6 +790,8 @@ def render_contributions(g, cam: Camera, c2w, weights, weight_args=None, mode: s
         the others; the second pass skips the chunks of cells that hold none of theirs. For callers whose
         novelty can only fall to 0 (the planner's view cache: a Gaussian at novelty 0 gains nothing in any
         beam), it gives the same numbers where they matter, bit for bit, for less work.
+      footprint: False leaves the footprint out (0) for callers that use `weighted` only (the planner); the
+        second pass then skips its sums, and `weighted` is the same.
     Returns: `Contributions` (render, weighted ``[N]``, footprint ``[N]``); jit- and vmap-able (batched as
     `render` is), not differentiable. Raises ValueError as `render` does.
     """
@@ -767,7 +803,7 @@ def render_contributions(g, cam: Camera, c2w, weights, weight_args=None, mode: s
     _capacities(cam, g.means.shape[-2], max_visible, max_fragments)
     cfg = _Config(mode=mode, near=float(near), max_visible=None if max_visible is None else int(max_visible),
                   max_fragments=None if max_fragments is None else int(max_fragments), n_bins=int(n_bins),
-                  only_novel=bool(only_novel))
+                  only_novel=bool(only_novel), footprint=bool(footprint))
     return _contributor(cfg, weights)(_as_arrays(g), _as_arrays(cam), jnp.asarray(c2w, jnp.float32),
                                       _as_arrays(weight_args))
 

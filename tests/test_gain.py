@@ -263,6 +263,46 @@ def test_mark_observed_only_clears_novelty(seed, tolerance, hit_share):
     assert np.all(more[nov == 0.0] == 0.0)
 
 
+def test_contributions_without_the_footprint_read_kept_cells_and_give_the_same_weights(monkeypatch):
+    """`render_contributions(footprint=False)` (the planner's call): the render keeps the cells of its first
+    `splat.FAST_KEEP` chunks and the second pass reads them instead of recomputing them; the weights are the
+    ones with the footprint (every chunk recomputed) bit for bit, with and without ``only_novel``, vmapped
+    over poses (the CPU lanes; the plain vmap of accelerators, which keeps none, within float32 rounding),
+    and the footprint is 0. Views of several chunks, with FAST_KEEP at its default and at 2 (kept chunks,
+    then recomputed ones)."""
+    rng = np.random.default_rng(5)
+    n = 1500
+    means = np.stack([rng.uniform(-3, 3, n), rng.uniform(3, 9, n), rng.uniform(-2, 2, n)], -1)
+    novelty = np.where(rng.uniform(size=n) < 0.3, 0.0, rng.uniform(0.2, 1, n))
+    g = Gaussians(means=jnp.asarray(means, jnp.float32), radii=jnp.asarray(rng.uniform(0.2, 0.8, n), jnp.float32),
+                  opacity=jnp.asarray(rng.uniform(0.3, 1.0, n), jnp.float32), novelty=jnp.asarray(novelty, jnp.float32))
+    c2w = jnp.stack([look_at(jnp.asarray(e, jnp.float32), jnp.array([0.0, 6.0, 0.0]))
+                     for e in ([0.0, 0.0, 0.0], [1.0, 0.5, -0.5])])
+    cap = 400 * CAM.height * CAM.width
+    assert int(render_stats(g, CAM, c2w[0], max_fragments=cap).kept_blocks) > 3 * splat.FAST_CHUNK
+
+    def run(only_novel, footprint, cpu_map=True):
+        cfg = splat._Config("fast", NEAR, None, cap, splat.DEFAULT_BINS, cpu_map=cpu_map, only_novel=only_novel,
+                            footprint=footprint)
+        return jax.jit(jax.vmap(lambda c: splat._contributor(cfg, _gain_pixel_weights)(g, CAM, c,
+                                                                                     jnp.float32(4.0))))(c2w)
+
+    for only_novel in (False, True):
+        want = run(only_novel, True)  # every chunk recomputed, whatever FAST_KEEP is
+        assert np.asarray(want.footprint).any()
+        np.testing.assert_allclose(run(only_novel, False, cpu_map=False).weighted, want.weighted, rtol=1e-6,
+                                   atol=1e-5)  # the plain vmap keeps no cells
+        for keep in (splat.FAST_KEEP, 2):
+            monkeypatch.setattr(splat, "FAST_KEEP", keep)
+            splat._contributor.cache_clear()  # the jitted programs read FAST_KEEP when traced
+            got = run(only_novel, False)
+            np.testing.assert_array_equal(got.weighted, want.weighted)
+            np.testing.assert_array_equal(got.render.depth, want.render.depth)
+            assert not np.asarray(got.footprint).any()
+            monkeypatch.undo()
+    splat._contributor.cache_clear()
+
+
 def test_only_novel_contributions_are_the_full_ones_for_novel_gaussians_and_zero_for_the_rest():
     """`render_contributions(only_novel=True)` (the planner's view cache): the chunks of cells without a
     Gaussian of novelty > 0 are skipped, and the novel Gaussians' contributions and footprints are the full
