@@ -626,6 +626,9 @@ def _contrib_view(cfg: _Config, weights, skip: bool, g, cam: Camera, c2w, weight
     r, (data, layout, factor, axes, nblk) = _view(cfg, skip, g, cam, c2w, keep=True, with_novelty=cfg.mode != "fast")
     w = jnp.asarray(weights(r, weight_args), jnp.float32).reshape(-1)
     if cfg.mode == "fast":  # factor(bin, p) W(p) per slot; the dead slot is bins (hw + 1)
+        # W computed once before the product: fused into it, XLA:CPU recomputed W from the depth for every
+        # bin (4 % of the contributions on the benchmark)
+        w = jax.lax.optimization_barrier(w)
         per_bin = factor * jnp.concatenate([w, jnp.zeros(1, jnp.float32)])[None, :]
         q = jnp.concatenate([per_bin.reshape(-1), jnp.zeros(1, jnp.float32)])
 
