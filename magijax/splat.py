@@ -228,8 +228,29 @@ def _owners(mark, first_block: int | jax.Array, size: int, carry):
     """Keys of the Gaussians owning blocks ``[first_block, first_block + size)`` (forward fill of the
     marks, continuing from ``carry``, the owner of the block before). Done per chunk, so a view only pays
     for the chunks it uses."""
-    keys = jax.lax.cummax(jax.lax.dynamic_slice_in_dim(mark, first_block, size))
+    keys = _running_max(jax.lax.dynamic_slice_in_dim(mark, first_block, size))
     return jnp.maximum(keys, carry)
+
+
+def _running_max(x, lanes: int = 32):
+    """`lax.cummax` of an int32 ``x [M]`` (M a multiple of ``lanes``). On CPU as ``lanes`` segments walked side
+    by side by a scan over their M / lanes rows, then each offset by the maxima before it: XLA:CPU's cummax of
+    1024 values took 10.6 us, this 2.8 (docs/notes/2026-12-18-the-second-pass.md); `lax.cummax` elsewhere."""
+    def rows(x):
+        y = x.reshape(lanes, -1).T  # y[r, l] = x[l * rows + r]: lane l is one contiguous segment
+
+        def step(top, row):
+            top = jnp.maximum(top, row)
+            return top, top
+
+        _, inclusive = jax.lax.scan(step, y[0], y)  # y[0]: a carry of y's type (shard_map axes too)
+        top = jax.lax.cummax(inclusive[-1])  # the maximum up to each segment's end
+        before = jnp.concatenate([jnp.full((1,), jnp.iinfo(x.dtype).min, x.dtype), top[:-1]])
+        return jnp.maximum(inclusive, before[None, :]).T.reshape(-1)
+
+    if x.shape[-1] % lanes:
+        return jax.lax.cummax(x)
+    return jax.lax.platform_dependent(x, cpu=rows, default=jax.lax.cummax)
 
 
 def _fast_layout(sc: _Screen, max_blocks: int, n_bins: int, hw: int, skip: bool = False,

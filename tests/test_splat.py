@@ -299,3 +299,16 @@ def test_inside_shard_map(rendered):
     out = f(stack(SCENES), jnp.asarray(POSES))
     for a, b in zip(out, rendered["fast"]):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
+
+
+def test_block_owners_running_max_equals_numpys_on_marks_and_on_any_int32():
+    """`splat._running_max` (the blocks' owners: a scan over rows of 32 segments on CPU) against numpy's
+    running maximum, on chunks of marks as the layout writes them (-1 but at a Gaussian's first block) and on
+    arbitrary int32 values, at the chunk sizes of both modes and at a length it hands to `lax.cummax`."""
+    rng = np.random.default_rng(3)
+    run = jax.jit(splat._running_max)
+    for n in (splat.FAST_CHUNK, splat.EXACT_CHUNK, 100):
+        marks = np.where(rng.uniform(size=n) < 0.1, np.arange(n) * 7, -1).astype(np.int32)
+        anything = rng.integers(np.iinfo(np.int32).min, np.iinfo(np.int32).max, n, dtype=np.int32)
+        for x in (marks, anything, np.full(n, -1, np.int32)):
+            np.testing.assert_array_equal(run(x), np.maximum.accumulate(x))
