@@ -234,8 +234,9 @@ def _owners(mark, first_block: int | jax.Array, size: int, carry):
 
 def _running_max(x, lanes: int = 32):
     """`lax.cummax` of an int32 ``x [M]`` (M a multiple of ``lanes``). On CPU as ``lanes`` segments walked side
-    by side by a scan over their M / lanes rows, then each offset by the maxima before it: XLA:CPU's cummax of
-    1024 values took 10.6 us, this 2.8 (docs/notes/2026-12-18-the-second-pass.md); `lax.cummax` elsewhere."""
+    by side by a scan over their M / lanes rows, then each offset by the maxima before it: several times
+    faster than XLA:CPU's cummax of a chunk (docs/notes/2026-12-18-the-second-pass.md); `lax.cummax`
+    elsewhere."""
     def rows(x):
         y = x.reshape(lanes, -1).T  # y[r, l] = x[l * rows + r]: lane l is one contiguous segment
 
@@ -648,7 +649,7 @@ def _contrib_view(cfg: _Config, weights, skip: bool, g, cam: Camera, c2w, weight
     w = jnp.asarray(weights(r, weight_args), jnp.float32).reshape(-1)
     if cfg.mode == "fast":  # factor(bin, p) W(p) per slot; the dead slot is bins (hw + 1)
         # W computed once before the product: fused into it, XLA:CPU recomputed W from the depth for every
-        # bin (4 % of the contributions on the benchmark)
+        # bin (docs/notes/2026-12-18-the-second-pass.md)
         w = jax.lax.optimization_barrier(w)
         per_bin = factor * jnp.concatenate([w, jnp.zeros(1, jnp.float32)])[None, :]
         q = jnp.concatenate([per_bin.reshape(-1), jnp.zeros(1, jnp.float32)])
