@@ -630,7 +630,7 @@ class Contributions(NamedTuple):
     weighted: ``d/d n_i sum_p W(p) novelty(p)``, the Gaussian's share of any W-weighted sum of the novelty
       image per unit of its novelty (the image is linear in novelty, so ``sum_p W novelty = <n, weighted>``).
     footprint: ``sum_p alpha_i(p)``, its footprint mass with nothing in front (the 0.99 clip and 1/255 cut
-      applied; image pixels only).
+      applied; image pixels only); 0 when `render_contributions` was asked to leave it out.
     """
 
     render: Render
