@@ -45,7 +45,7 @@ from magijax.camera import Camera, look_at
 from magijax.gain import coverage_gain, mark_observed
 from magijax.gaussians import Gaussians, radii_from_knn, sample_proxies
 from magijax.splat import (NEAR, Render, _absorbance, _block_table, _capacities, _cells, _fast_layout, _gather_blocks,
-                           _screen, render, render_stats)
+                           _gaussians_of, _screen, render, render_stats)
 
 SCENE_MIN = np.array([-30.0, -30.0, 0.0])
 SCENE_MAX = np.array([30.0, 30.0, 32.0])
@@ -101,7 +101,7 @@ def straightforward_render(g, cam: Camera, c2w, max_fragments: int | None = None
     keys = jax.lax.cummax(layout.mark)  # every block's owner
     blk = jnp.arange(keys.shape[-1], dtype=jnp.int32)
     table = _block_table(sc, g.novelty, layout, cam.width)
-    b = _gather_blocks(table, layout, jnp.where(keys >= 0, keys % n, 0), blk)
+    b = _gather_blocks(table, layout, _gaussians_of(keys, n), blk)
     slot, alpha = _cells(b, cam.width, hw)
     slot, alpha = slot.reshape(-1), alpha.reshape(-1)
     z = jnp.repeat(b.z, alpha.shape[0] // b.z.shape[0])

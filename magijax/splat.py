@@ -398,17 +398,17 @@ def _skippable_ys(skip: bool, needed, work, carry, dead, axes: frozenset = froze
 
 def _composite_fast(sc: _Screen, novelty, layout: _Layout, n: int, hw: int, width: int, n_bins: int,
                     skip: bool, axes: frozenset = frozenset(), with_novelty: bool = True, with_factor: bool = False,
-                    keep: int = 0):
+                    kept_chunks: int = 0):
     """Fast-mode images ``[hw]`` (novelty, alpha, depth), the per-bin novelty factor ``[bins, hw + 1]``
     (`_resolve_bins`; None without ``with_factor``), the block table (`_block_table`) and, with
     ``with_factor``, what the second pass (`_weights_pass`) needs: every chunk's block owners ``[chunks,
-    FAST_CHUNK]`` (keys, -1 in skipped chunks) and the cells (flat slots ``[keep, FAST_CHUNK * BLOCK]``,
-    absorbance ``[keep, FAST_CHUNK, BLOCK]``; dead in skipped chunks) of the first ``keep`` chunks, so that
-    it reads those and recomputes the others' from their owners without the running max again.
+    FAST_CHUNK]`` (keys, -1 in skipped chunks) and the cells (flat slots ``[K, FAST_CHUNK * BLOCK]``,
+    absorbance ``[K, FAST_CHUNK, BLOCK]``; dead in skipped chunks) of the first K = ``kept_chunks`` chunks,
+    so that it reads those and recomputes the others' from their owners without the running max again.
     ``with_novelty=False`` leaves out the novelty slab (the novelty image is then 0)."""
     size = n_bins * (hw + 1)
     steps = layout.mark.shape[-1] // FAST_CHUNK
-    keep = min(keep, steps) if with_factor else 0
+    keep = min(kept_chunks, steps) if with_factor else 0
     table = _block_table(sc, novelty, layout, width)
 
     def step(carry, k, emit: bool):
@@ -438,15 +438,20 @@ def _composite_fast(sc: _Screen, novelty, layout: _Layout, n: int, hw: int, widt
     A, AN, AZ, _ = carry
     A, AZ = A.reshape(n_bins, hw + 1), AZ.reshape(n_bins, hw + 1)
     AN = AN.reshape(n_bins, hw + 1) if with_novelty else jnp.zeros_like(A)
-    kept = (jnp.concatenate([owners, rest]), cells, keep) if with_factor else None
+    kept = (jnp.concatenate([owners, rest]), cells) if with_factor else None
     return (*_resolve_bins(A, AN, AZ, hw, with_factor, axes), table, kept)
+
+
+def _gaussians_of(keys, n: int):
+    """The Gaussians owning blocks of fast-mode owner ``keys`` (`_owners`; keys are i or n + i, 0 where -1)."""
+    return jnp.where(keys >= 0, keys % n, 0)
 
 
 def _fast_chunk(table, layout: _Layout, n: int, width: int, size: int, k, keys):
     """Chunk ``k`` of the fast-mode buffer, its blocks owned by ``keys [FAST_CHUNK]`` (`_owners`): (owner
     Gaussians ``[FAST_CHUNK]``, `_Blocks`, flat slots ``[FAST_CHUNK * BLOCK]``, alpha and absorbance
     ``[FAST_CHUNK, BLOCK]``)."""
-    gid = jnp.where(keys >= 0, keys % n, 0)
+    gid = _gaussians_of(keys, n)
     blk = k * FAST_CHUNK + jnp.arange(FAST_CHUNK, dtype=jnp.int32)
     b = _gather_blocks(table, layout, gid, blk)
     slot, alpha = _cells(b, width, size)  # the dead slot `size` is dropped by the sums
@@ -654,16 +659,16 @@ def _contrib_view(cfg: _Config, weights, skip: bool, g, cam: Camera, c2w, weight
         per_bin = factor * jnp.concatenate([w, jnp.zeros(1, jnp.float32)])[None, :]
         q = jnp.concatenate([per_bin.reshape(-1), jnp.zeros(1, jnp.float32)])
 
-        table, (owners, cells, n_kept) = data
+        table, (owners, cells) = data
         steps, per_step = layout.mark.shape[-1] // FAST_CHUNK, FAST_CHUNK
+        n_kept = cells[1].shape[0]  # the chunks whose cells the render kept (0: none)
 
         def recomputed(k):
             gid, _, slot, alpha, a = _fast_chunk(table, layout, n, cam.width, q.shape[0] - 1, k, owners[k])
             return slot, a, alpha, gid
 
         def kept(k):  # without the footprint (which alone needs alpha)
-            keys = owners[k]
-            return cells[0][k], cells[1][k], None, jnp.where(keys >= 0, keys % n, 0)
+            return cells[0][k], cells[1][k], None, _gaussians_of(owners[k], n)
         phases = [(0, n_kept, kept), (n_kept, steps, recomputed)]
     else:  # W(p) per pixel; the dead slot is hw
         q = jnp.concatenate([w, jnp.zeros(1, jnp.float32)])
