@@ -12,6 +12,9 @@ renderer sees a realistic mix. d_th = S / 2, tolerance = 0.01 S, safety radius =
 Rows, all measured in this one run on the same machine:
 - compiled: `jax.jit(make_plan_step(config))`: compile time (trace + lower + XLA compile) and latency
   (best and median of `--repeats` calls after a warm-up);
+- compiled, view cache reused: the same plan step called as a loop calls it, with the `ViewCache` of each
+  call passed to the next and donated (``jax.jit(plan_step, donate_argnums=1)``), so a search neither
+  allocates nor zeroes its cache; its plan is checked to be the first row's bit for bit;
 - compiled, views shared out: the same plan step with ``view_axis`` inside `jax.shard_map` over every host
   device (the CPU split one device per core, `config.use_host_devices`, as the CLI and an episode alone
   run it: each search step's views are rendered by the devices in turn and gathered); its beams are checked
@@ -44,7 +47,7 @@ from magijax.actions import legal_moves, scene_action_space
 from magijax.explore import VIEW_AXIS
 from magijax.gain import coverage_gain, mark_observed
 from magijax.gaussians import Gaussians, sample_proxies
-from magijax.planner import PlannerConfig, PlanState, make_plan_step
+from magijax.planner import PlannerConfig, PlanState, ViewCache, make_plan_step
 from magijax.share import replicated
 from magijax.splat import render
 
@@ -161,14 +164,15 @@ def bench_planner(args) -> list[dict]:
           f"{cam.height} x {cam.width}, N_b = {n_beams}, N_d = {horizon}, mode {mode}, "
           f"A = {space.n_actions}, start {scene.start_indices[a['start']].tolist()}")
     rows, plans = [], {}
-    variants = [("compiled plan_step, view cache (default)", True, False),
-                ("compiled plan_step, view_cache=False", False, False)]
+    variants = [("compiled plan_step, view cache (default)", True, False, False),
+                ("compiled plan_step, view_cache=False", False, False, False),
+                ("compiled plan_step, view cache reused between calls (donated)", True, False, True)]
     devices = jax.local_devices()
     if len(devices) > 1:
         variants.append((f"compiled plan_step, view cache, views shared over {len(devices)} host devices", True,
-                         True))
+                         True, False))
     runs = []  # (name, call, repeats, compile s, views); timed below in interleaved rounds
-    for name, cache, shared in variants:
+    for name, cache, shared, reuse in variants:
         config = PlannerConfig(cam=cam, space=space, d_th=d_th, tolerance=tol, safety_radius=safety,
                                max_beams=n_beams, max_horizon=horizon, mode=mode, view_cache=cache,
                                view_axis=VIEW_AXIS if shared else None)
@@ -177,11 +181,22 @@ def bench_planner(args) -> list[dict]:
         if shared:
             fn = replicated(fn, jax.sharding.Mesh(np.array(devices), (VIEW_AXIS,)))
         t = time.perf_counter()
-        compiled = jax.jit(fn).lower(state).compile()
+        if reuse:  # the cache of each call goes into the next (ViewCache: a search reads only what it wrote)
+            held = {"cache": ViewCache.create(config, g, start)}
+            compiled = jax.jit(fn, donate_argnums=1).lower(state, held["cache"]).compile()
+
+            def call(c=compiled, s=state, held=held):
+                plan = c(s, held["cache"])
+                held["cache"] = plan.cache
+                return jax.block_until_ready(plan)
+        else:
+            compiled = jax.jit(fn).lower(state).compile()
+            call = functools.partial(lambda c, s: jax.block_until_ready(c(s)), compiled, state)
         compile_s = time.perf_counter() - t
-        plans[name] = plan = jax.block_until_ready(compiled(state))  # warm-up
-        runs.append((name, functools.partial(lambda c, s: jax.block_until_ready(c(s)), compiled, state),
-                     a["planner_repeats"], compile_s, int(plan.n_views)))
+        plans[name] = plan = call()  # warm-up
+        if reuse:
+            plans[name] = plan = plan.replace(cache=None)
+        runs.append((name, call, a["planner_repeats"], compile_s, int(plan.n_views)))
 
     (_, _, _), fns = python_loop_search(g, cam, start, space, n_beams, 1, d_th, tol, safety, mode)  # compile
     result = {}
@@ -216,6 +231,9 @@ def bench_planner(args) -> list[dict]:
         same = list(np.asarray(plan.actions)) == loop_actions
         print(f"same plan as the loops ({name}): {same}  (value {float(plan.value):.3f} vs {loop_value:.3f})")
     first = plans[variants[0][0]]
+    reused = plans[variants[2][0]]
+    print(f"same plan, bit for bit, with the view cache reused ({variants[2][0]}): "
+          f"{jax.tree_util.tree_all(jax.tree_util.tree_map(np.array_equal, first, reused))}")
     for name, plan in list(plans.items())[1:]:
         if "shared" in name:  # another device count compiles another program: gains may differ in the last bit
             same = np.array_equal(np.asarray(first.beam_actions), np.asarray(plan.beam_actions))

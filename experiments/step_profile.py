@@ -89,13 +89,14 @@ def run(args) -> dict:
     calls = {"t": 0}
     original = E._step
 
-    def keeping_step(st, mesh, decide, agents, tasks, c2w, depth, bumped):
+    def keeping_step(st, mesh, decide, agents, tasks, c2w, depth, bumped, *caches):
         t = calls["t"]
         calls["t"] += 1
-        if t in at:  # a host copy before the call (the agents' buffers are donated to it)
+        if t in at:  # a host copy before the call (the agents' buffers are donated to it; so are the view
+            # caches of newer checkouts, whose contents no step reads)
             kept[t] = (st, mesh, jax.device_get(decide), jax.device_get(agents), jax.device_get(tasks),
-                       np.asarray(c2w), np.asarray(depth), np.asarray(bumped))
-        return original(st, mesh, decide, agents, tasks, c2w, depth, bumped)
+                       np.asarray(c2w), np.asarray(depth), np.asarray(bumped), jax.device_get(caches))
+        return original(st, mesh, decide, agents, tasks, c2w, depth, bumped, *caches)
 
     E._step = keeping_step
     try:
@@ -119,7 +120,7 @@ def run(args) -> dict:
     tracker0 = E.CoverageTracker.for_scene(scene, n=cfg.n_samples, seed=0)
     parts = {k: [] for k, _, _ in PARTS}
     for t in at:
-        st, mesh, decide, agents, tasks, c2w, depth, bumped = kept[t]
+        st, mesh, decide, agents, tasks, c2w, depth, bumped, caches = kept[t]
         shared = getattr(st, "view_axis", None) is not None
 
         def on_mesh(fn):  # the episode's mesh when it shares its loops out (every device gets the same input)
@@ -185,9 +186,16 @@ def run(args) -> dict:
         stats = jax.vmap(lambda c: render_stats(drawn, st.cam, c))(jnp.asarray(plan.c2w))
         out.setdefault("cells_per_view", []).append(float(np.mean(np.asarray(stats.blocks) * 16)))
 
-        def device_step():  # the agents' buffers are donated: a fresh device copy per call
-            return E._step(st, mesh, jnp.asarray(decide), jax.device_put(agents), tasks, jnp.asarray(c2w),
-                           jnp.asarray(depth), jnp.asarray(bumped))
+        held = [jax.device_put(caches, caches and jax.sharding.NamedSharding(
+            mesh, jax.sharding.PartitionSpec(E.BATCH_AXIS)))]
+
+        def device_step():  # the agents' buffers are donated: a fresh device copy per call; the view caches
+            # (donated too) go from each call to the next, as in the episode
+            out = E._step(st, mesh, jnp.asarray(decide), jax.device_put(agents), tasks, jnp.asarray(c2w),
+                          jnp.asarray(depth), jnp.asarray(bumped), *held[0])
+            if held[0]:
+                held[0] = (out[2],)
+            return out
         parts["device_step"].append(median_time(device_step, args.repeats))
     out["parts"] = {k: float(np.mean(v)) for k, v in parts.items()}
     out["load_parts"] = os.getloadavg()[0]

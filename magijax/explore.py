@@ -51,7 +51,7 @@ from .metrics import CoverageTracker, auc as auc_of, completeness
 from .occupancy.backends import default_checkpoint, load_backend
 from .occupancy.model import read_checkpoint_info
 from .occupancy.mapping import carving_evidence, init_map
-from .planner import PlannerConfig, PlanState
+from .planner import PlannerConfig, PlanState, ViewCache
 from .policies import (PLANNING_POLICIES, check_policy, frontier_action, make_plan_step, occupied_along,
                        proxy_neighbours, random_action)
 from .scene import Scene, clear_of_geometry, floor_below, load_scene
@@ -265,36 +265,52 @@ def shadow_stop(st: _Statics, agent: Agent, task: Task) -> jax.Array:
                            shadow=task.avoid_shadow, vertical=task.vertical_seen)
 
 
-def plan(st: _Statics, agent: Agent, task: Task, key):
+def _plan_config(st: _Statics, task: Task) -> PlannerConfig:
+    return PlannerConfig(cam=st.cam, space=task.space, d_th=task.d_th, tolerance=task.tolerance,
+                         safety_radius=task.safety, max_beams=st.max_beams, max_horizon=st.max_horizon, mode=st.mode,
+                         view_axis=st.view_axis)
+
+
+def plan(st: _Statics, agent: Agent, task: Task, key, cache: ViewCache | None = None):
     """The beam-search policies' planning step (`policies.make_plan_step`: refresh, then search) with the
-    episode's run-time N_b / N_d: (agent with the refreshed map, `planner.Plan`)."""
-    config = PlannerConfig(cam=st.cam, space=task.space, d_th=task.d_th, tolerance=task.tolerance,
-                           safety_radius=task.safety, max_beams=st.max_beams, max_horizon=st.max_horizon,
-                           mode=st.mode, view_axis=st.view_axis)
+    episode's run-time N_b / N_d: (agent with the refreshed map, `planner.Plan`). ``cache``: the view cache
+    for the search to reuse (`view_cache`), returned as ``Plan.cache``."""
+    config = _plan_config(st, task)
     state = PlanState.create(config, agent.gaussians, agent.pose, n_beams=task.n_beams, horizon=task.horizon,
                              first_ok=~shadow_stop(st, agent, task), refused=agent.refused, flown=agent.flown,
                              blocking=blocking(agent, task))
-    state, belief, p = make_plan_step(config, st.rules)(state, agent.belief, key)
+    state, belief, p = make_plan_step(config, st.rules)(state, agent.belief, key, cache)
     return agent.replace(gaussians=state.gaussians, belief=belief), p
 
 
-def _decide(st: _Statics, agent: Agent, task: Task):
-    """The policy's next move: (agent, action or ``NO_ACTION``, its imagined gain). A beam-search policy plans
-    when no planned move is left and keeps the plan's first N_f moves; random / frontier decide every step."""
+def view_cache(st: _Statics, agent: Agent, task: Task) -> ViewCache | None:
+    """An empty `planner.ViewCache` for `plan` (the searched Gaussians: the proxies and the map's surface
+    Gaussians), or None for the policies that do not search. A batch step carries one per device from search
+    to search (`_batch_step`), so no search allocates and zeroes its own."""
+    if st.kind != "plan":
+        return None
+    drawn = jax.eval_shape(lambda a: imagine.with_surface(st.rules, a.gaussians, a.belief.map), agent)
+    return ViewCache.create(_plan_config(st, task), drawn, agent.pose)
+
+
+def _decide(st: _Statics, agent: Agent, task: Task, cache: ViewCache | None = None):
+    """The policy's next move: (agent, action or ``NO_ACTION``, its imagined gain, ``cache``). A beam-search
+    policy plans when no planned move is left and keeps the plan's first N_f moves; random / frontier decide
+    every step. ``cache``: the search's view cache (`view_cache`), passed on."""
     key, k_act = jax.random.split(agent.key)
     agent = agent.replace(key=key)
     if st.kind == "plan":
-        def replan(agent):
-            agent, p = plan(st, agent, task, k_act)
+        def replan(agent, cache):
+            agent, p = plan(st, agent, task, k_act, cache)
             return agent.replace(queue=p.actions, queue_gain=p.gains, queue_pos=jnp.int32(0),
-                                 queue_len=jnp.minimum(p.n_steps, task.n_f).astype(jnp.int32))
+                                 queue_len=jnp.minimum(p.n_steps, task.n_f).astype(jnp.int32)), p.cache
 
-        agent = jax.lax.cond(agent.queue_pos >= agent.queue_len, replan, lambda a: a, agent)
+        agent, cache = jax.lax.cond(agent.queue_pos >= agent.queue_len, replan, lambda a, c: (a, c), agent, cache)
         left = agent.queue_pos < agent.queue_len
         i = jnp.minimum(agent.queue_pos, agent.queue.shape[0] - 1)
         action = jnp.where(left, agent.queue[i], NO_ACTION).astype(jnp.int32)
         gain = jnp.where(left, agent.queue_gain[i], 0.0).astype(jnp.float32)
-        return agent.replace(queue_pos=agent.queue_pos + left.astype(jnp.int32)), action, gain
+        return agent.replace(queue_pos=agent.queue_pos + left.astype(jnp.int32)), action, gain, cache
     k_occ, k_act = jax.random.split(k_act)
     g, belief = imagine.refresh(st.rules, agent.gaussians, agent.belief, k_occ)
     agent = agent.replace(gaussians=g, belief=belief)
@@ -312,47 +328,58 @@ def _decide(st: _Statics, agent: Agent, task: Task):
                                                k_act, allowed=allowed, refused=agent.refused, flown=agent.flown,
                                                blocking=blocking(agent, task), obstacles=obstacles)
         agent = agent.replace(target=target, abandoned=abandoned)
-    return agent, a, jnp.float32(0.0)
+    return agent, a, jnp.float32(0.0), cache
 
 
-def _episode_step(st: _Statics, decide, agent: Agent, task: Task, c2w, depth, bumped):
+def _episode_step(st: _Statics, decide, agent: Agent, task: Task, c2w, depth, bumped,
+                  cache: ViewCache | None = None):
     """One step of one episode on device: settle the pending move, take the view, decide (when ``decide``),
-    and propose the move. Returns (agent, (action, gain, legal, move [2, 3], c2w of the pending pose))."""
+    and propose the move. Returns (agent, (action, gain, legal, move [2, 3], c2w of the pending pose), the
+    search's view ``cache`` after the step)."""
 
-    def run(agent):
+    def run(agent, cache):
         agent = _settle(agent, bumped)
         agent = observe_view(st, agent, task, c2w, depth)
-        agent, action, gain = jax.lax.cond(decide, lambda a: _decide(st, a, task),
-                                           lambda a: (a, jnp.int32(NO_ACTION), jnp.float32(0.0)), agent)
+        agent, action, gain, cache = jax.lax.cond(
+            decide, lambda a, c: _decide(st, a, task, c),
+            lambda a, c: (a, jnp.int32(NO_ACTION), jnp.float32(0.0), c), agent, cache)
         nxt, ok = task.space.step(agent.pose, jnp.maximum(action, 0))
         moving = action != NO_ACTION
         move = jnp.stack([task.space.position(agent.pose), task.space.position(nxt)])
         agent = agent.replace(pending=nxt, moving=moving, move=move)
-        return agent, (action, gain, ok & moving, move, task.space.c2w(nxt))
+        return agent, (action, gain, ok & moving, move, task.space.c2w(nxt)), cache
 
-    def idle(agent):  # a padding episode
+    def idle(agent, cache):  # a padding episode
         return agent, (jnp.int32(NO_ACTION), jnp.float32(0.0), jnp.zeros((), bool), agent.move,
-                       task.space.c2w(agent.pose))
+                       task.space.c2w(agent.pose)), cache
 
-    return jax.lax.cond(task.active, run, idle, agent)
+    return jax.lax.cond(task.active, run, idle, agent, cache)
 
 
-def _batch_step(st: _Statics, mesh, decide, agents: Agent, tasks: Task, c2w, depth, bumped):
+def _batch_step(st: _Statics, mesh, decide, agents: Agent, tasks: Task, c2w, depth, bumped, caches=None):
     """One device call for the whole batch: the episodes of each device's shard one after another inside the
-    program (`lax.map`: bit-identical to one episode alone on a CPU, where a `vmap` over episodes is neither
-    exact nor faster; docs/notes/2026-12-16-batching-probe.md), the shards in parallel over the 'batch'
-    mesh axis (`jax.shard_map`). Over the 'views' axis (`view_lanes`) the step runs replicated, and the
-    search shares out its renders among that axis' devices (`planner.map_compacted`)."""
+    program (a `lax.scan`: bit-identical to one episode alone on a CPU, where a `vmap` over episodes is
+    neither exact nor faster; docs/notes/2026-12-16-batching-probe.md), the shards in parallel over the
+    'batch' mesh axis (`jax.shard_map`). Over the 'views' axis (`view_lanes`) the step runs replicated, and
+    the search shares out its renders among that axis' devices (`planner.map_compacted`). ``caches``: one
+    `view_cache` per batch shard (leading axis sharded over 'batch'; None for the policies that do not
+    search), carried from episode to episode and returned for the next step: (agents, outputs, caches)."""
 
-    def local(decide, agents, tasks, c2w, depth, bumped):
-        return jax.lax.map(lambda x: _episode_step(st, decide, *x), (agents, tasks, c2w, depth, bumped))
+    def local(decide, agents, tasks, c2w, depth, bumped, caches):
+        def one(cache, x):
+            agent, out, cache = _episode_step(st, decide, *x, cache)
+            return cache, (agent, out)
+
+        cache = jax.tree_util.tree_map(lambda x: x[0], caches)
+        cache, (agents, out) = jax.lax.scan(one, cache, (agents, tasks, c2w, depth, bumped))
+        return agents, out, jax.tree_util.tree_map(lambda x: x[None], cache)
 
     spec, rep = jax.sharding.PartitionSpec(BATCH_AXIS), jax.sharding.PartitionSpec()
-    return jax.shard_map(local, mesh=mesh, in_specs=(rep,) + (spec,) * 5, out_specs=spec, check_vma=False)(
-        decide, agents, tasks, c2w, depth, bumped)
+    return jax.shard_map(local, mesh=mesh, in_specs=(rep,) + (spec,) * 6, out_specs=spec, check_vma=False)(
+        decide, agents, tasks, c2w, depth, bumped, caches)
 
 
-_step = jax.jit(_batch_step, static_argnames=("st", "mesh"), donate_argnames=("agents",))
+_step = jax.jit(_batch_step, static_argnames=("st", "mesh"), donate_argnames=("agents", "caches"))
 _start_c2w = jax.jit(jax.vmap(lambda task, agent: task.space.c2w(agent.pose)))
 
 
@@ -578,6 +605,10 @@ def _run_group(setups: list[_Setup], steps: int, mesh, keep_frames: bool, bar,
     agents, tasks = jax.device_put((agents, tasks), sharding)
     # the start poses' c2w, computed by the program that computes every later one
     c2w = np.asarray(_start_c2w(tasks, agents))
+    # one search view cache per batch shard, handed from step to step (donated)
+    cache = jax.eval_shape(lambda: view_cache(st, setups[0].agent, setups[0].task))
+    caches = None if cache is None else jax.device_put(jax.tree_util.tree_map(
+        lambda x: np.zeros((mesh.shape[BATCH_AXIS],) + x.shape, x.dtype), cache), sharding)
     bumped = np.zeros(n_pad, bool)
     recs = [_Record(steps, keep_frames) for _ in setups]
     scenes: dict[int, list[int]] = {}  # the rows of each scene's episodes
@@ -602,8 +633,8 @@ def _run_group(setups: list[_Setup], steps: int, mesh, keep_frames: bool, bar,
                 if keep_frames:
                     recs[i].frames.append((rgb[k], depth_s[k]))
         t_dec = time.perf_counter()
-        agents, out = _step(st, mesh, jnp.asarray(t < steps), agents, tasks, jnp.asarray(c2w),
-                            jnp.asarray(depth_p), jnp.asarray(bumped))
+        agents, out, caches = _step(st, mesh, jnp.asarray(t < steps), agents, tasks, jnp.asarray(c2w),
+                                    jnp.asarray(depth_p), jnp.asarray(bumped), caches)
         action, gain, legal, move, c2w_next = (np.asarray(x) for x in out)
         dt = time.perf_counter() - t_dec
         if probe is not None:  # the episodes' rows, in the order of setups, on the host

@@ -64,7 +64,7 @@ from .gain import coverage_gain, gain_contribution, mark_observed
 from .share import axis_devices, share_out
 from .splat import DEFAULT_MODE, render
 
-__all__ = ["NO_ACTION", "Plan", "PlannerConfig", "PlanState", "beam_search", "make_plan_step"]
+__all__ = ["NO_ACTION", "Plan", "PlannerConfig", "PlanState", "ViewCache", "beam_search", "make_plan_step"]
 
 
 @struct.dataclass
@@ -84,6 +84,8 @@ class Plan:
     All final beams, best first (rows with ``beam_values == -inf`` are dead slots, not plans):
       beam_actions ``[B, T]``, beam_states (leading ``[B, T]``), beam_c2w ``[B, T, 4, 4]``,
       beam_gains ``[B, T]``, beam_values ``[B]``.
+    cache: the `ViewCache` after the search when the plan step was given one to reuse (``plan_step(state,
+      cache)``: pass it to the next call, donated); None otherwise.
     """
 
     actions: jax.Array
@@ -99,6 +101,7 @@ class Plan:
     beam_c2w: jax.Array
     beam_gains: jax.Array
     beam_values: jax.Array
+    cache: Any = None
 
 
 # ------------------------------------------------------------------------------------------ search state
@@ -169,12 +172,24 @@ class ViewCache:
     (`gain.gain_contribution`). Geometry and opacity are fixed during a search, so a pose is rendered once
     per search however many beams or steps propose it; its median depth (for `mark_observed`) does not
     depend on novelty either.
+
+    Only the first ``size`` slots are ever read, so a search may start from the cache of an earlier one
+    with ``size`` set to 0 (`make_plan_step`'s ``cache``): the same plan, bit for bit, without allocating
+    and zeroing ``C x (N + H W)`` floats per search. `ViewCache.create` makes one for a config.
     """
 
     keys: jax.Array      # [C, K] int32 bit patterns of the pose states
     contrib: jax.Array   # [C, N] d gain / d novelty
     depth: jax.Array     # [C, H, W] median depth
     size: jax.Array      # int32, slots in use
+
+    @classmethod
+    def create(cls, config: "PlannerConfig", gaussians, pose) -> "ViewCache":
+        """An empty cache for `make_plan_step(config)` with these Gaussians (their count) and a pose of the
+        config's space (its key size): ``C = A (1 + (max_horizon - 1) max_beams)`` slots."""
+        cap = config.space.n_actions * (1 + (config.max_horizon - 1) * config.max_beams)
+        return _empty_cache(cap, _key_size(pose), gaussians.opacity.shape[-1],
+                            (config.cam.height, config.cam.width))
 
 
 def _tree_take(tree, idx):
@@ -210,14 +225,33 @@ def init_beams(p: Problem, start, novelty) -> BeamState:
     return BeamState(pose=pose0, novelty=novelty0, value=value0)
 
 
-def init_cache(p: Problem, start) -> ViewCache:
-    """An empty cache with room for every view a search can render: at most A views at step 0 and B x A
-    at each later step."""
-    cap = p.n_actions * (1 + (p.t_out - 1) * p.n_out)
-    n_key = pose_keys(jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], start), 1).shape[1]
-    n = p.g.novelty.shape[-1]
+def _key_size(pose) -> int:
+    return pose_keys(jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], pose), 1).shape[1]
+
+
+def _empty_cache(cap: int, n_key: int, n: int, hw: tuple) -> ViewCache:
     return ViewCache(keys=jnp.zeros((cap, n_key), jnp.int32), contrib=jnp.zeros((cap, n), jnp.float32),
-                     depth=jnp.zeros((cap,) + p.hw, jnp.float32), size=jnp.int32(0))
+                     depth=jnp.zeros((cap,) + tuple(hw), jnp.float32), size=jnp.int32(0))
+
+
+def init_cache(p: Problem, start, reuse: ViewCache | None = None) -> ViewCache:
+    """An empty cache with room for every view a search can render: at most A views at step 0 and B x A
+    at each later step; ``reuse``: an earlier search's cache of that shape, emptied (size 0) rather than a
+    new zeroed one."""
+    cap = p.n_actions * (1 + (p.t_out - 1) * p.n_out)
+    make = lambda: _empty_cache(cap, _key_size(start), p.g.novelty.shape[-1], p.hw)  # noqa: E731
+    if reuse is None:
+        return make()
+    want = jax.eval_shape(make)
+    if not isinstance(reuse, ViewCache):
+        raise ValueError(f"cache must be a ViewCache (ViewCache.create(config, gaussians, pose)), got "
+                         f"{type(reuse).__name__}")
+    got = {k: tuple(getattr(reuse, k).shape) for k in ("keys", "contrib", "depth", "size")}
+    need = {k: tuple(getattr(want, k).shape) for k in got}
+    if got != need:
+        raise ValueError(f"cache shapes {got} do not fit this search's {need} (ViewCache.create with the "
+                         f"plan step's config, Gaussians and pose)")
+    return reuse.replace(size=jnp.zeros_like(reuse.size))
 
 
 # ------------------------------------------------------------------------------------------ search steps
@@ -411,8 +445,11 @@ def backtrack(records, slots) -> tuple:
     return jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), out)
 
 
-def search(p: Problem, start, view_cache: bool = True) -> Plan:
-    """The beam search (module docstring) from pose ``start``, composed of the functions above."""
+def search(p: Problem, start, view_cache: bool = True, cache: ViewCache | None = None) -> Plan:
+    """The beam search (module docstring) from pose ``start``, composed of the functions above; ``cache``:
+    an earlier search's `ViewCache` to reuse (`init_cache`), returned filled as ``Plan.cache``."""
+    if cache is not None and not view_cache:
+        raise ValueError("a view cache to reuse needs view_cache=True")
 
     def step_direct(carry, nxt, valid):
         beams, cache = carry
@@ -443,8 +480,8 @@ def search(p: Problem, start, view_cache: bool = True) -> Plan:
         return carry, (record, active)
 
     beams0 = init_beams(p, start, p.g.novelty)
-    cache0 = init_cache(p, start) if view_cache else None
-    (final, _), (records, active) = jax.lax.scan(step, (beams0, cache0),
+    cache0 = init_cache(p, start, cache) if view_cache else None
+    (final, cache_end), (records, active) = jax.lax.scan(step, (beams0, cache0),
                                                  jnp.arange(max(p.t_out, 2), dtype=jnp.int32))
     n_views = jnp.sum(records[-1])
     actions, gains, poses, c2ws = backtrack(records[:-1], jnp.arange(p.max_beams, dtype=jnp.int32))
@@ -454,7 +491,8 @@ def search(p: Problem, start, view_cache: bool = True) -> Plan:
     actions, gains, c2ws, poses = cut(actions), cut(gains), cut(c2ws), jax.tree_util.tree_map(cut, poses)
     return Plan(actions=actions[0], states=_tree_take(poses, 0), c2w=c2ws[0], gains=gains[0], value=value,
                 n_steps=n_steps, valid=n_steps > 0, n_views=n_views, beam_actions=actions, beam_states=poses,
-                beam_c2w=c2ws, beam_gains=gains, beam_values=final.value[:p.n_out])
+                beam_c2w=c2ws, beam_gains=gains, beam_values=final.value[:p.n_out],
+                cache=None if cache is None else cache_end)
 
 
 def problem(g, cam: Camera, space: ActionSpace, n_beams, horizon, d_th, tolerance, safety_radius, *,
@@ -723,24 +761,33 @@ class PlanState:
 
 
 def make_plan_step(config: PlannerConfig):
-    """A pure ``plan_step(state: PlanState) -> Plan`` for ``jax.jit``: the beam search with the config's
-    static sizes and the state's run-time N_b / N_d. Vmap it over ``PlanState`` fields, e.g. ``n_beams`` /
-    ``horizon`` for an ablation grid::
+    """A pure ``plan_step(state: PlanState, cache: ViewCache | None = None) -> Plan`` for ``jax.jit``: the
+    beam search with the config's static sizes and the state's run-time N_b / N_d. Vmap it over
+    ``PlanState`` fields, e.g. ``n_beams`` / ``horizon`` for an ablation grid::
 
         axes = PlanState(gaussians=None, pose=None, n_beams=0, horizon=0)
         plans = jax.jit(jax.vmap(plan_step, in_axes=(axes,)))(grid_state)
+
+    ``cache``: a `ViewCache` to search in instead of a new one (`ViewCache.create(config, gaussians, pose)`
+    once, then each plan's ``Plan.cache``), for repeated calls: with it donated, a search neither allocates
+    nor zeroes its ``C x (N + H W)`` floats (99 MB at the cpu preset). The plan
+    is the same bit for bit (a search reads only the slots it wrote)::
+
+        step = jax.jit(plan_step, donate_argnums=1)
+        cache = ViewCache.create(config, gaussians, pose)
+        plan = step(state, cache); cache = plan.cache
 
     The planning step of an episode (imagined-map refresh, then this search, in one program) is
     `policies.make_plan_step`.
     """
 
-    def plan_step(state: PlanState) -> Plan:
+    def plan_step(state: PlanState, cache: ViewCache | None = None) -> Plan:
         p = problem(state.gaussians, config.cam, config.space, state.n_beams, state.horizon, config.d_th,
                     config.tolerance, config.safety_radius, max_beams=config.max_beams,
                     max_horizon=config.max_horizon, mode=config.mode, render_batch=config.render_batch,
                     render_options=_options(config.render_options), first_ok=state.first_ok,
                     refused=state.refused, flown=state.flown, blocking=state.blocking,
                     obstacles=state.obstacles, view_axis=config.view_axis)
-        return search(p, state.pose, config.view_cache)
+        return search(p, state.pose, config.view_cache, cache)
 
     return plan_step

@@ -43,15 +43,17 @@ def check_policy(policy: str) -> str:
 
 
 def make_plan_step(config: PlannerConfig, imagine: ImagineConfig):
-    """The planning step of the beam-search policies, one pure function for ``jax.jit``:
-    ``plan_step(state: PlanState, belief: imagine.Belief, key) -> (state, belief, Plan)``: the imagined map
-    is refreshed (`imagine.refresh`: online training step, occupancy query, opacities), then the beam search
-    runs on the new Gaussians (`planner.make_plan_step`), with every point of the map's surface buffer an
-    obstacle under ``imagine.surface_obstacles`` and the first moves `occupied_along` stops not taken. Returned
-    state and belief carry the new Gaussians, parameters, optimizer state and loss."""
+    """The planning step of the beam-search policies, one pure function for ``jax.jit``: ``plan_step(state:
+    PlanState, belief: imagine.Belief, key, cache=None) -> (state, belief, Plan)``: the imagined map is
+    refreshed (`imagine.refresh`: online training step, occupancy query, opacities), then the beam search runs
+    on the new Gaussians (`planner.make_plan_step`), with every point of the map's surface buffer an obstacle
+    under ``imagine.surface_obstacles`` and the first moves `occupied_along` stops not taken. Returned state
+    and belief carry the new Gaussians, parameters, optimizer state and loss. ``cache``: a `planner.ViewCache`
+    for the search to reuse (`planner.make_plan_step`; sized for the searched Gaussians, the map's surface
+    Gaussians included), returned as ``Plan.cache``."""
     search = make_search_step(config)
 
-    def plan_step(state: PlanState, belief: Belief, key):
+    def plan_step(state: PlanState, belief: Belief, key, cache=None):
         g, belief = refresh(imagine, state.gaussians, belief, key)
         stop = occupied_along(imagine, config.space, state.pose, belief, state.flown)
         if stop is not None:
@@ -65,7 +67,7 @@ def make_plan_step(config: PlannerConfig, imagine: ImagineConfig):
             obstacles = state.obstacles
         elif state.obstacles is not None:
             obstacles = jnp.concatenate([state.obstacles, obstacles])
-        plan = search(state.replace(gaussians=drawn, blocking=block, obstacles=obstacles))
+        plan = search(state.replace(gaussians=drawn, blocking=block, obstacles=obstacles), cache)
         return state.replace(gaussians=g), belief, plan
 
     return plan_step

@@ -1,5 +1,6 @@
 """Beam search against brute force on tiny scenes (12 x 16 images, a few hundred Gaussians)."""
 
+import dataclasses
 import functools
 import itertools
 
@@ -330,6 +331,46 @@ def test_plan_step_is_deterministic_and_compiles_once():
     search(g=G.replace(novelty=jnp.asarray(nov)), start=(0, 1, 1, 3, 5), n_beams=3, horizon=2, max_beams=5,
            max_horizon=4, safety=0.25)
     assert _search_jit._cache_size() == before
+
+
+def test_a_reused_view_cache_gives_the_same_plan_bit_for_bit():
+    """A plan step given a cache to reuse (donated) reads only the slots its own search wrote: a cache whose
+    every slot holds a pose of this search with NaN contributions and depths, and a cache left by another
+    search, give the plan of a fresh cache exactly."""
+    config = PlannerConfig(cam=CAM, space=SPACE, d_th=D_TH, tolerance=TOL, safety_radius=SAFETY,
+                           max_beams=5, max_horizon=4, render_options=tuple(RENDER.items()))
+    state = PlanState.create(config, G, SPACE.state(START), n_beams=3, horizon=4)
+    ref = jax.jit(make_plan_step(config))(state)
+    assert ref.cache is None and int(ref.n_views) > 4
+    step = jax.jit(make_plan_step(config), donate_argnums=1)
+    empty = P.ViewCache.create(config, G, SPACE.state(START))
+    cap = 10 * (1 + 3 * 5)  # A (1 + (max_horizon - 1) max_beams)
+    assert empty.contrib.shape == (cap, N) and empty.depth.shape == (cap, 12, 16) and int(empty.size) == 0
+    # poisoned: the poses this search visits, in every slot, with NaN views, all slots "in use"
+    visited = P.pose_keys(ref.beam_states, 5 * 4)
+    poisoned = empty.replace(keys=jnp.tile(visited, (-(-cap // visited.shape[0]), 1))[:cap],
+                             contrib=jnp.full_like(empty.contrib, jnp.nan), depth=jnp.full_like(empty.depth, jnp.nan),
+                             size=jnp.int32(cap))
+    got = step(state, poisoned)
+    chex.assert_trees_all_equal(got.replace(cache=None), ref)
+    assert int(got.cache.size) == int(ref.n_views)
+    # the cache another search left (another pose and novelty), then back
+    nov = np.ones(N, np.float32)
+    nov[::3] = 0.0
+    other = PlanState.create(config, G.replace(novelty=jnp.asarray(nov)), SPACE.state((2, 3, 1, 1, 7)), n_beams=5,
+                             horizon=4)
+    ref_other = jax.jit(make_plan_step(config))(other)
+    got_other = step(other, got.cache)
+    chex.assert_trees_all_equal(got_other.replace(cache=None), ref_other)
+    again = step(state, got_other.cache)
+    chex.assert_trees_all_equal(again.replace(cache=None), ref)
+    assert step._cache_size() == 1
+    # a cache of another config is refused, as is one for a search without the view cache
+    small = P.ViewCache.create(dataclasses.replace(config, max_beams=2), G, SPACE.state(START))
+    with pytest.raises(ValueError, match="do not fit"):
+        make_plan_step(config)(state, small)
+    with pytest.raises(ValueError, match="view_cache=True"):
+        make_plan_step(dataclasses.replace(config, view_cache=False))(state, empty)
 
 
 def wall_scene():
