@@ -25,7 +25,9 @@ Rows, all measured in this one run on the same machine:
 The searches are timed in interleaved rounds, one call of each per round (``--repeats`` rounds; the loops
 take part in the first ``--loop-repeats``), so that the machine's drifts in speed fall on every row alike.
 The ratio is python-loop latency / compiled latency. The 1-minute load average before and after the timing
-is printed with each row, because the machine is shared, and so is this process's CPU time.
+is printed with each row, because the machine is shared, and so is this process's CPU time. For each
+compiled row the temporary memory of its program (XLA's memory analysis) and the minor page faults of one
+more call (the fresh memory it touches) are printed.
 
 `bench_planner(args)` is the section function for experiments/speed.py's ``SECTIONS`` hook.
 """
@@ -36,6 +38,7 @@ import argparse
 import functools
 import os
 import platform
+import resource
 import time
 
 import jax
@@ -172,6 +175,7 @@ def bench_planner(args) -> list[dict]:
         variants.append((f"compiled plan_step, view cache, views shared over {len(devices)} host devices", True,
                          True, False))
     runs = []  # (name, call, repeats, compile s, views); timed below in interleaved rounds
+    memory = []
     for name, cache, shared, reuse in variants:
         config = PlannerConfig(cam=cam, space=space, d_th=d_th, tolerance=tol, safety_radius=safety,
                                max_beams=n_beams, max_horizon=horizon, mode=mode, view_cache=cache,
@@ -197,6 +201,11 @@ def bench_planner(args) -> list[dict]:
         if reuse:
             plans[name] = plan = plan.replace(cache=None)
         runs.append((name, call, a["planner_repeats"], compile_s, int(plan.n_views)))
+        faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        call()  # one more, untimed: the minor page faults of a call (fresh memory the call touches)
+        faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults
+        memory.append(f"memory of {name}: temporaries {compiled.memory_analysis().temp_size_in_bytes / 2**20:.1f} "
+                      f"MiB, minor page faults of a call {faults}")
 
     (_, _, _), fns = python_loop_search(g, cam, start, space, n_beams, 1, d_th, tol, safety, mode)  # compile
     result = {}
@@ -223,6 +232,8 @@ def bench_planner(args) -> list[dict]:
         comp = "-" if r["compile_s"] is None else f"{r['compile_s']:.1f}"
         print(f"| {r['search']} | {comp} | {r['best_s']:.2f} | {r['median_s']:.2f} | {r['cpu_s']:.2f} | "
               f"{r['views']} | {r['load']} |")
+    print()
+    print("\n".join(memory))
     print()
     for r in rows[:-1]:
         r["ratio_wall"], r["ratio_cpu"] = rows[-1]["best_s"] / r["best_s"], rows[-1]["cpu_s"] / r["cpu_s"]
