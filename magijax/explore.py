@@ -23,12 +23,12 @@ values and its AUC (`metrics.auc`) is the trapezoid over them divided by ``steps
 Batches (`explore_batch`; `explore` is a batch of one): episodes that can share a compiled step advance in
 lockstep, one device call of `_step` per step for the whole batch: settle the last move, observe, decide (a
 beam-search policy replans when its queue of planned moves is empty), propose the next move. Inside the
-call each device maps the episode step over its episodes (`lax.map`, bit-identical to one episode alone on
-a CPU); the batch axis is sharded over the local devices (`jax.shard_map`, a 'batch' mesh axis). The static
-arguments are only the sizes, the decision kind, the rules and the batch's N_b / N_d maxima; scenes,
-thresholds, seeds and (N_b, N_d, N_f) are run-time batch arrays, so one compile serves many batches. Host
-work is the sensor, the coverage metric and the simulator's collision test, batched per scene
-(docs/batching.md).
+call each device runs the episode step over its episodes one after another (a `lax.scan` that hands the
+search's view cache on, bit-identical to one episode alone on a CPU); the batch axis is sharded over the
+local devices (`jax.shard_map`, a 'batch' mesh axis). The static arguments are only the sizes, the
+decision kind, the rules and the batch's N_b / N_d maxima; scenes, thresholds, seeds and (N_b, N_d, N_f)
+are run-time batch arrays, so one compile serves many batches. Host work is the sensor, the coverage metric
+and the simulator's collision test, batched per scene (docs/batching.md).
 """
 
 from __future__ import annotations
@@ -274,7 +274,7 @@ def _plan_config(st: _Statics, task: Task) -> PlannerConfig:
 def plan(st: _Statics, agent: Agent, task: Task, key, cache: ViewCache | None = None):
     """The beam-search policies' planning step (`policies.make_plan_step`: refresh, then search) with the
     episode's run-time N_b / N_d: (agent with the refreshed map, `planner.Plan`). ``cache``: the view cache
-    for the search to reuse (`view_cache`), returned as ``Plan.cache``."""
+    for the search to reuse (`empty_view_cache`), returned as ``Plan.cache``."""
     config = _plan_config(st, task)
     state = PlanState.create(config, agent.gaussians, agent.pose, n_beams=task.n_beams, horizon=task.horizon,
                              first_ok=~shadow_stop(st, agent, task), refused=agent.refused, flown=agent.flown,
@@ -283,7 +283,7 @@ def plan(st: _Statics, agent: Agent, task: Task, key, cache: ViewCache | None = 
     return agent.replace(gaussians=state.gaussians, belief=belief), p
 
 
-def view_cache(st: _Statics, agent: Agent, task: Task) -> ViewCache | None:
+def empty_view_cache(st: _Statics, agent: Agent, task: Task) -> ViewCache | None:
     """An empty `planner.ViewCache` for `plan` (the searched Gaussians: the proxies and the map's surface
     Gaussians), or None for the policies that do not search. A batch step carries one per device from search
     to search (`_batch_step`), so no search allocates and zeroes its own."""
@@ -296,7 +296,7 @@ def view_cache(st: _Statics, agent: Agent, task: Task) -> ViewCache | None:
 def _decide(st: _Statics, agent: Agent, task: Task, cache: ViewCache | None = None):
     """The policy's next move: (agent, action or ``NO_ACTION``, its imagined gain, ``cache``). A beam-search
     policy plans when no planned move is left and keeps the plan's first N_f moves; random / frontier decide
-    every step. ``cache``: the search's view cache (`view_cache`), passed on."""
+    every step. ``cache``: the search's view cache (`empty_view_cache`), passed on."""
     key, k_act = jax.random.split(agent.key)
     agent = agent.replace(key=key)
     if st.kind == "plan":
@@ -362,7 +362,7 @@ def _batch_step(st: _Statics, mesh, decide, agents: Agent, tasks: Task, c2w, dep
     neither exact nor faster; docs/notes/2026-12-16-batching-probe.md), the shards in parallel over the
     'batch' mesh axis (`jax.shard_map`). Over the 'views' axis (`view_lanes`) the step runs replicated, and
     the search shares out its renders among that axis' devices (`planner.map_compacted`). ``caches``: one
-    `view_cache` per batch shard (leading axis sharded over 'batch'; None for the policies that do not
+    `empty_view_cache` per batch shard (leading axis sharded over 'batch'; None for the policies that do not
     search), carried from episode to episode and returned for the next step: (agents, outputs, caches)."""
 
     def local(decide, agents, tasks, c2w, depth, bumped, caches):
@@ -606,7 +606,7 @@ def _run_group(setups: list[_Setup], steps: int, mesh, keep_frames: bool, bar,
     # the start poses' c2w, computed by the program that computes every later one
     c2w = np.asarray(_start_c2w(tasks, agents))
     # one search view cache per batch shard, handed from step to step (donated)
-    cache = jax.eval_shape(lambda: view_cache(st, setups[0].agent, setups[0].task))
+    cache = jax.eval_shape(lambda: empty_view_cache(st, setups[0].agent, setups[0].task))
     caches = None if cache is None else jax.device_put(jax.tree_util.tree_map(
         lambda x: np.zeros((mesh.shape[BATCH_AXIS],) + x.shape, x.dtype), cache), sharding)
     bumped = np.zeros(n_pad, bool)

@@ -187,9 +187,8 @@ class ViewCache:
     def create(cls, config: "PlannerConfig", gaussians, pose) -> "ViewCache":
         """An empty cache for `make_plan_step(config)` with these Gaussians (their count) and a pose of the
         config's space (its key size): ``C = A (1 + (max_horizon - 1) max_beams)`` slots."""
-        cap = config.space.n_actions * (1 + (config.max_horizon - 1) * config.max_beams)
-        return _empty_cache(cap, _key_size(pose), gaussians.opacity.shape[-1],
-                            (config.cam.height, config.cam.width))
+        return _empty_cache(_cache_slots(config.space.n_actions, config.max_beams, config.max_horizon),
+                            _key_size(pose), gaussians.opacity.shape[-1], (config.cam.height, config.cam.width))
 
 
 def _tree_take(tree, idx):
@@ -225,6 +224,11 @@ def init_beams(p: Problem, start, novelty) -> BeamState:
     return BeamState(pose=pose0, novelty=novelty0, value=value0)
 
 
+def _cache_slots(n_actions: int, max_beams: int, max_horizon: int) -> int:
+    """Room for every view a search can render: at most A views at step 0 and B x A at each later step."""
+    return n_actions * (1 + (max_horizon - 1) * max_beams)
+
+
 def _key_size(pose) -> int:
     return pose_keys(jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], pose), 1).shape[1]
 
@@ -235,10 +239,9 @@ def _empty_cache(cap: int, n_key: int, n: int, hw: tuple) -> ViewCache:
 
 
 def init_cache(p: Problem, start, reuse: ViewCache | None = None) -> ViewCache:
-    """An empty cache with room for every view a search can render: at most A views at step 0 and B x A
-    at each later step; ``reuse``: an earlier search's cache of that shape, emptied (size 0) rather than a
-    new zeroed one."""
-    cap = p.n_actions * (1 + (p.t_out - 1) * p.n_out)
+    """An empty cache (`_cache_slots` slots); ``reuse``: an earlier search's cache of that shape, emptied
+    (size 0) rather than a new zeroed one."""
+    cap = _cache_slots(p.n_actions, p.n_out, p.t_out)
     make = lambda: _empty_cache(cap, _key_size(start), p.g.novelty.shape[-1], p.hw)  # noqa: E731
     if reuse is None:
         return make()
@@ -482,7 +485,7 @@ def search(p: Problem, start, view_cache: bool = True, cache: ViewCache | None =
     beams0 = init_beams(p, start, p.g.novelty)
     cache0 = init_cache(p, start, cache) if view_cache else None
     (final, cache_end), (records, active) = jax.lax.scan(step, (beams0, cache0),
-                                                 jnp.arange(max(p.t_out, 2), dtype=jnp.int32))
+                                                         jnp.arange(max(p.t_out, 2), dtype=jnp.int32))
     n_views = jnp.sum(records[-1])
     actions, gains, poses, c2ws = backtrack(records[:-1], jnp.arange(p.max_beams, dtype=jnp.int32))
     n_steps = jnp.sum(active.astype(jnp.int32))
@@ -770,8 +773,8 @@ def make_plan_step(config: PlannerConfig):
 
     ``cache``: a `ViewCache` to search in instead of a new one (`ViewCache.create(config, gaussians, pose)`
     once, then each plan's ``Plan.cache``), for repeated calls: with it donated, a search neither allocates
-    nor zeroes its ``C x (N + H W)`` floats (99 MB at the cpu preset). The plan
-    is the same bit for bit (a search reads only the slots it wrote)::
+    nor zeroes its ``C x (N + H W)`` floats (99 MB at the cpu preset). The plan is the same bit for bit (a
+    search reads only the slots it wrote)::
 
         step = jax.jit(plan_step, donate_argnums=1)
         cache = ViewCache.create(config, gaussians, pose)
