@@ -14,7 +14,8 @@ Rows, all measured in this one run on the same machine:
   (best and median of `--repeats` calls after a warm-up);
 - compiled, view cache reused: the same plan step called as a loop calls it, with the `ViewCache` of each
   call passed to the next and donated (``jax.jit(plan_step, donate_argnums=1)``), so a search neither
-  allocates nor zeroes its cache; its plan is checked to be the first row's bit for bit;
+  allocates nor zeroes its cache; its plan, made in the cache a search from the next start pose left, is
+  checked to be the first row's bit for bit;
 - compiled, views shared out: the same plan step with ``view_axis`` inside `jax.shard_map` over every host
   device (the CPU split one device per core, `config.use_host_devices`, as the CLI and an episode alone
   run it: each search step's views are rendered by the devices in turn and gathered); its beams are checked
@@ -185,7 +186,7 @@ def bench_planner(args) -> list[dict]:
         if shared:
             fn = replicated(fn, jax.sharding.Mesh(np.array(devices), (VIEW_AXIS,)))
         t = time.perf_counter()
-        if reuse:  # the cache of each call goes into the next (ViewCache: a search reads only what it wrote)
+        if reuse:  # the cache of each call goes into the next (ViewCache: only what a search wrote counts)
             held = {"cache": ViewCache.create(config, g, start)}
             compiled = jax.jit(fn, donate_argnums=1).lower(state, held["cache"]).compile()
 
@@ -197,6 +198,8 @@ def bench_planner(args) -> list[dict]:
             compiled = jax.jit(fn).lower(state).compile()
             call = functools.partial(lambda c, s: jax.block_until_ready(c(s)), compiled, state)
         compile_s = time.perf_counter() - t
+        if reuse:  # the plan compared below is made in the cache a search from the next start pose left
+            call(s=state.replace(pose=space.state(scene.start_indices[(a["start"] + 1) % len(scene.start_indices)])))
         plans[name] = plan = call()  # warm-up
         if reuse:
             plans[name] = plan = plan.replace(cache=None)

@@ -173,9 +173,11 @@ class ViewCache:
     per search however many beams or steps propose it; its median depth (for `mark_observed`) does not
     depend on novelty either.
 
-    Only the first ``size`` slots are ever read, so a search may start from the cache of an earlier one
-    with ``size`` set to 0 (`make_plan_step`'s ``cache``): the same plan, bit for bit, without allocating
-    and zeroing ``C x (N + H W)`` floats per search. `ViewCache.create` makes one for a config.
+    Only slots the search wrote reach the plan: lookups match keys below ``size`` only, and what is
+    gathered from other slots (for invalid candidates and dead beams) is masked out. So a search may start
+    from the cache of an earlier one with ``size`` set to 0 (`make_plan_step`'s ``cache``): the same plan,
+    bit for bit, without allocating and zeroing ``C x (N + H W)`` floats per search. `ViewCache.create`
+    makes one for a config.
     """
 
     keys: jax.Array      # [C, K] int32 bit patterns of the pose states
@@ -249,11 +251,12 @@ def init_cache(p: Problem, start, reuse: ViewCache | None = None) -> ViewCache:
     if not isinstance(reuse, ViewCache):
         raise ValueError(f"cache must be a ViewCache (ViewCache.create(config, gaussians, pose)), got "
                          f"{type(reuse).__name__}")
-    got = {k: tuple(getattr(reuse, k).shape) for k in ("keys", "contrib", "depth", "size")}
-    need = {k: tuple(getattr(want, k).shape) for k in got}
+    got = {k: (tuple(getattr(reuse, k).shape), jnp.dtype(getattr(reuse, k).dtype).name)
+           for k in ("keys", "contrib", "depth", "size")}
+    need = {k: (tuple(getattr(want, k).shape), jnp.dtype(getattr(want, k).dtype).name) for k in got}
     if got != need:
-        raise ValueError(f"cache shapes {got} do not fit this search's {need} (ViewCache.create with the "
-                         f"plan step's config, Gaussians and pose)")
+        raise ValueError(f"cache shapes and dtypes {got} do not fit this search's {need} (ViewCache.create "
+                         f"with the plan step's config, Gaussians and pose)")
     return reuse.replace(size=jnp.zeros_like(reuse.size))
 
 
@@ -773,8 +776,9 @@ def make_plan_step(config: PlannerConfig):
 
     ``cache``: a `ViewCache` to search in instead of a new one (`ViewCache.create(config, gaussians, pose)`
     once, then each plan's ``Plan.cache``), for repeated calls: with it donated, a search neither allocates
-    nor zeroes its ``C x (N + H W)`` floats (99 MB at the cpu preset). The plan is the same bit for bit (a
-    search reads only the slots it wrote)::
+    nor zeroes its ``C x (N + H W)`` floats (99 MB at the cpu preset). The plan is the same bit for bit
+    (only slots the search wrote reach it, `ViewCache`). Under ``vmap`` give each grid point its own cache
+    (batched, ``in_axes=0``)::
 
         step = jax.jit(plan_step, donate_argnums=1)
         cache = ViewCache.create(config, gaussians, pose)

@@ -334,9 +334,9 @@ def test_plan_step_is_deterministic_and_compiles_once():
 
 
 def test_a_reused_view_cache_gives_the_same_plan_bit_for_bit():
-    """A plan step given a cache to reuse (donated) reads only the slots its own search wrote: a cache whose
-    every slot holds a pose of this search with NaN contributions and depths, and a cache left by another
-    search, give the plan of a fresh cache exactly."""
+    """A plan step given a cache to reuse (donated): only the slots its own search wrote reach the plan, so
+    a cache whose every slot holds a pose of this search with NaN contributions and depths, and a cache left
+    by another search, give the plan of a fresh cache exactly."""
     config = PlannerConfig(cam=CAM, space=SPACE, d_th=D_TH, tolerance=TOL, safety_radius=SAFETY,
                            max_beams=5, max_horizon=4, render_options=tuple(RENDER.items()))
     state = PlanState.create(config, G, SPACE.state(START), n_beams=3, horizon=4)
