@@ -199,10 +199,9 @@ def bench_planner(args) -> list[dict]:
             call = functools.partial(lambda c, s: jax.block_until_ready(c(s)), compiled, state)
         compile_s = time.perf_counter() - t
         if reuse:  # the plan compared below is made in the cache a search from the next start pose left
-            call(s=state.replace(pose=space.state(scene.start_indices[(a["start"] + 1) % len(scene.start_indices)])))
-        plans[name] = plan = call()  # warm-up
-        if reuse:
-            plans[name] = plan = plan.replace(cache=None)
+            other = scene.start_indices[(a["start"] + 1) % len(scene.start_indices)]
+            call(s=state.replace(pose=space.state(other)))
+        plans[name] = plan = call().replace(cache=None)  # warm-up (the plans compared hold no cache)
         runs.append((name, call, a["planner_repeats"], compile_s, int(plan.n_views)))
         faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         call()  # one more, untimed: the minor page faults of a call (fresh memory the call touches)
